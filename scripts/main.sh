@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The main job: set up .venv/ if needed, then run the reproduction example on the project's
+# own embedded default data. Extra arguments go to the example script.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+bash scripts/setup_env.sh
+exec "$root/.venv/bin/python" examples/demo_geometry.py "$@"

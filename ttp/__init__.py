@@ -1,0 +1,10 @@
+"""ttp: differentiable geometry components for correspondence-driven monocular 3D
+reconstruction.
+
+Import the subpackages you need (``from ttp.solvers import PoseDeformSolver``); importing
+``ttp`` itself loads none of them.
+"""
+
+__version__ = "0.1.0.dev0"
+
+SUBPACKAGES = ("geometry", "solvers", "render", "losses", "metrics", "models", "data")

@@ -1,0 +1,177 @@
+r"""The weak-perspective (scaled orthographic) camera of DESIGN.md.
+
+.. math::
+    u = s\,(R X)_{xy} + t, \qquad \text{depth} = s\,(R X)_z
+
+with :math:`R` ``(B, 3, 3)``, :math:`t` ``(B, 2)`` and :math:`s` ``(B,)``. Image coordinates are
+NDC in [-1, 1] (x right, y down); the camera looks along +z, so smaller depth is nearer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .conversions import matrix_to_quaternion, quaternion_to_matrix
+from .validation import check_tensor
+
+__all__ = ["WeakPerspectiveCamera"]
+
+# x -> -x in the object frame and in the image: left-right mirroring.
+_MIRROR = (-1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class WeakPerspectiveCamera:
+    """A batch of weak-perspective cameras.
+
+    Args:
+        rotation: (B, 3, 3) object-to-camera rotations.
+        translation: (B, 2) image-plane translations, NDC.
+        scale: (B,) scales (positive for a camera in front of the object).
+
+    Raises:
+        ShapeError: the shapes do not match ``(B, 3, 3)``, ``(B, 2)``, ``(B,)`` with one B.
+        TypeError: non-tensors, non-floating dtypes, or mixed dtypes or devices.
+
+    Example:
+        >>> cam = WeakPerspectiveCamera(torch.eye(3)[None], torch.zeros(1, 2), torch.ones(1))
+        >>> cam.project(torch.tensor([[[0.5, -0.25, 2.0]]]))
+        tensor([[[ 0.5000, -0.2500]]])
+        >>> cam.depth(torch.tensor([[[0.5, -0.25, 2.0]]]))
+        tensor([[2.]])
+    """
+
+    rotation: torch.Tensor
+    translation: torch.Tensor
+    scale: torch.Tensor
+
+    def __post_init__(self) -> None:
+        sizes = check_tensor(self.rotation, "rotation", ("B", 3, 3))
+        check_tensor(self.translation, "translation", ("B", 2), sizes=sizes)
+        check_tensor(self.scale, "scale", ("B",), sizes=sizes)
+        for name in ("translation", "scale"):
+            t = getattr(self, name)
+            if t.dtype != self.rotation.dtype or t.device != self.rotation.device:
+                raise TypeError(
+                    f"{name}: expected dtype {self.rotation.dtype} on {self.rotation.device} "
+                    f"like rotation, got {t.dtype} on {t.device}"
+                )
+
+    @property
+    def batch_size(self) -> int:
+        """The number of cameras, B."""
+        return self.rotation.shape[0]
+
+    def _check_points(self, points: torch.Tensor) -> None:
+        check_tensor(points, "points", ("B", None, 3), sizes={"B": self.batch_size})
+
+    def transform_points(self, points: torch.Tensor) -> torch.Tensor:
+        """Points to (x, y) in NDC and depth, the input the rasteriser takes.
+
+        Args:
+            points: (B, N, 3) points, object frame.
+
+        Returns:
+            (B, N, 3): ``[..., :2]`` is :meth:`project`, ``[..., 2]`` is :meth:`depth`.
+        """
+        self._check_points(points)
+        rotated = points @ self.rotation.transpose(-1, -2)
+        scaled = self.scale[:, None, None] * rotated
+        offset = torch.cat((self.translation, torch.zeros_like(self.translation[:, :1])), -1)
+        return scaled + offset[:, None, :]
+
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        """Weak-perspective projection ``s (R X)_xy + t``.
+
+        Args:
+            points: (B, N, 3) points, object frame.
+
+        Returns:
+            (B, N, 2) image points, NDC.
+        """
+        self._check_points(points)
+        rotated = points @ self.rotation[:, :2, :].transpose(-1, -2)
+        return self.scale[:, None, None] * rotated + self.translation[:, None, :]
+
+    def depth(self, points: torch.Tensor) -> torch.Tensor:
+        """Depth ``s (R X)_z`` for the z-buffer (smaller is nearer).
+
+        Args:
+            points: (B, N, 3) points, object frame.
+
+        Returns:
+            (B, N) depths.
+        """
+        self._check_points(points)
+        return self.scale[:, None] * (points @ self.rotation[:, 2, :, None]).squeeze(-1)
+
+    def mirror(self) -> WeakPerspectiveCamera:
+        r"""The camera that sees the left-right mirrored object in the mirrored image.
+
+        With :math:`P = \operatorname{diag}(-1, 1, 1)`, projecting the mirrored object
+        :math:`P X` with :math:`(P R P,\; (-t_x, t_y),\; s)` gives the horizontally flipped
+        image :math:`(-u_x, u_y)` of :math:`X` under :math:`(R, t, s)`. For a left-right
+        symmetric object this is the camera to expect on the flipped image (CMR's and TTP's
+        quaternion flip :math:`(w, x, -y, -z)`). Applying it twice gives the camera back.
+
+        Returns:
+            The mirrored cameras.
+
+        Example:
+            >>> from ttp.geometry import random_rotation
+            >>> R = random_rotation(2, generator=torch.Generator().manual_seed(0))
+            >>> cam = WeakPerspectiveCamera(R, torch.randn(2, 2), torch.ones(2))
+            >>> X = torch.randn(2, 5, 3)
+            >>> flip = torch.tensor([-1.0, 1.0, 1.0])
+            >>> u = cam.mirror().project(X * flip)
+            >>> torch.allclose(u, cam.project(X) * flip[:2], atol=1e-6)
+            True
+        """
+        p = self.rotation.new_tensor(_MIRROR)
+        rotation = p[:, None] * self.rotation * p[None, :]
+        return WeakPerspectiveCamera(rotation, self.translation * p[:2], self.scale)
+
+    def to_packed(self) -> torch.Tensor:
+        """The 7-number form of older code (CMR, TTP): (scale, tx, ty, qw, qx, qy, qz).
+
+        Returns:
+            (B, 7) packed cameras; the quaternion is standardised to ``qw >= 0``.
+        """
+        q = matrix_to_quaternion(self.rotation)
+        return torch.cat((self.scale[:, None], self.translation, q), dim=-1)
+
+    @classmethod
+    def from_packed(cls, packed: torch.Tensor) -> WeakPerspectiveCamera:
+        """Cameras from the 7-number form (scale, tx, ty, qw, qx, qy, qz).
+
+        Args:
+            packed: (B, 7) packed cameras; the quaternion need not be normalised.
+
+        Returns:
+            The cameras.
+
+        Example:
+            >>> packed = torch.tensor([[2.0, 0.1, -0.2, 1.0, 0.0, 0.0, 0.0]])
+            >>> WeakPerspectiveCamera.from_packed(packed).to_packed()
+            tensor([[ 2.0000,  0.1000, -0.2000,  1.0000,  0.0000,  0.0000,  0.0000]])
+        """
+        check_tensor(packed, "packed", ("B", 7))
+        return cls(quaternion_to_matrix(packed[:, 3:]), packed[:, 1:3], packed[:, 0])
+
+    def detach(self) -> WeakPerspectiveCamera:
+        """The same cameras, detached from the autograd graph."""
+        return WeakPerspectiveCamera(
+            self.rotation.detach(), self.translation.detach(), self.scale.detach()
+        )
+
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> WeakPerspectiveCamera:
+        """The same cameras on another device and/or in another floating dtype."""
+        return WeakPerspectiveCamera(
+            self.rotation.to(device=device, dtype=dtype),
+            self.translation.to(device=device, dtype=dtype),
+            self.scale.to(device=device, dtype=dtype),
+        )

@@ -1,0 +1,407 @@
+r"""The rotation group SO(3): hat/vee, exponential and logarithm, Jacobians, distances.
+
+Rotations are ``(..., 3, 3)`` matrices acting on column vectors, axis-angle vectors are
+``(..., 3)`` (direction = axis, norm = angle in radians). Every function accepts any leading
+batch dimensions, follows the input's dtype and device, and has finite values and gradients
+everywhere, including at the angles 0 and pi (see each ``Note:``). Gradients are Euclidean
+(with respect to the entries of the input), so :func:`torch.autograd.gradcheck` applies.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._series import (
+    ASIN_OVER,
+    INVERSE_JACOBIAN_COEFFICIENT,
+    ONE_MINUS_COS_OVER_THETA2,
+    SIN_OVER_THETA,
+    THETA_MINUS_SIN_OVER_THETA3,
+    safe_norm,
+)
+from .validation import check_tensor
+
+__all__ = [
+    "geodesic_distance",
+    "random_rotation",
+    "so3_exp",
+    "so3_hat",
+    "so3_left_jacobian",
+    "so3_left_jacobian_inverse",
+    "so3_log",
+    "so3_right_jacobian",
+    "so3_right_jacobian_inverse",
+    "so3_vee",
+]
+
+
+def so3_hat(omega: torch.Tensor) -> torch.Tensor:
+    r"""The skew-symmetric matrix of a 3-vector: ``so3_hat(a) @ b == cross(a, b)``.
+
+    .. math::
+        \hat\omega = \begin{pmatrix} 0 & -\omega_z & \omega_y \\
+        \omega_z & 0 & -\omega_x \\ -\omega_y & \omega_x & 0 \end{pmatrix}
+
+    Args:
+        omega: (..., 3) vectors.
+
+    Returns:
+        (..., 3, 3) skew-symmetric matrices.
+
+    Example:
+        >>> so3_hat(torch.tensor([1.0, 2.0, 3.0]))
+        tensor([[ 0., -3.,  2.],
+                [ 3.,  0., -1.],
+                [-2.,  1.,  0.]])
+    """
+    check_tensor(omega, "omega", (..., 3))
+    x, y, z = omega.unbind(-1)
+    zero = torch.zeros_like(x)
+    rows = (
+        torch.stack((zero, -z, y), dim=-1),
+        torch.stack((z, zero, -x), dim=-1),
+        torch.stack((-y, x, zero), dim=-1),
+    )
+    return torch.stack(rows, dim=-2)
+
+
+def so3_vee(matrix: torch.Tensor) -> torch.Tensor:
+    r"""The 3-vector of the skew-symmetric part of a matrix, the inverse of :func:`so3_hat`.
+
+    .. math::
+        \omega = \tfrac12 (M_{21} - M_{12},\; M_{02} - M_{20},\; M_{10} - M_{01})
+
+    Taking the skew-symmetric part first makes it the orthogonal projection onto so(3), so
+    ``so3_vee(so3_hat(w)) == w`` and a slightly non-skew input is handled gracefully.
+
+    Args:
+        matrix: (..., 3, 3) matrices.
+
+    Returns:
+        (..., 3) vectors.
+
+    Example:
+        >>> so3_vee(so3_hat(torch.tensor([1.0, 2.0, 3.0])))
+        tensor([1., 2., 3.])
+    """
+    check_tensor(matrix, "matrix", (..., 3, 3))
+    return _vee(matrix)
+
+
+def _vee(m: torch.Tensor) -> torch.Tensor:
+    return 0.5 * torch.stack(
+        (m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]),
+        dim=-1,
+    )
+
+
+def _combine(
+    w: torch.Tensor, identity: torch.Tensor, skew: torch.Tensor, outer: torch.Tensor
+) -> torch.Tensor:
+    """``identity * I + skew * hat(w) + outer * w w^T`` for (...,) coefficient tensors."""
+    x, y, z = w.unbind(-1)
+    a, b, c = identity, skew, outer
+    rows = (
+        torch.stack((a + c * x * x, c * x * y - b * z, c * x * z + b * y), dim=-1),
+        torch.stack((c * x * y + b * z, a + c * y * y, c * y * z - b * x), dim=-1),
+        torch.stack((c * x * z - b * y, c * y * z + b * x, a + c * z * z), dim=-1),
+    )
+    return torch.stack(rows, dim=-2)
+
+
+def so3_exp(axis_angle: torch.Tensor) -> torch.Tensor:
+    r"""The exponential map: axis-angle vectors to rotation matrices (Rodrigues' formula).
+
+    .. math::
+        \exp(\omega) = I + \frac{\sin\theta}{\theta}\hat\omega
+        + \frac{1 - \cos\theta}{\theta^2}\hat\omega^2, \qquad \theta = \|\omega\|
+
+    Args:
+        axis_angle: (..., 3) axis-angle vectors (any norm; angles past pi wrap around).
+
+    Returns:
+        (..., 3, 3) rotation matrices.
+
+    Note:
+        The coefficients are evaluated as Taylor series in :math:`\theta^2` below a per-dtype
+        threshold (about :math:`\theta < 1.1` in float32 and :math:`\theta < 0.21` in float64,
+        derived from ``torch.finfo(dtype).eps`` in ``ttp.geometry._series``), so the value at
+        :math:`\theta = 0` is the identity and its gradient is exact (the derivative of
+        :math:`\exp` at zero is ``hat``).
+
+    Example:
+        >>> R = so3_exp(torch.tensor([0.0, 0.0, torch.pi / 2]))
+        >>> R.round(decimals=6) + 0.0
+        tensor([[ 0., -1.,  0.],
+                [ 1.,  0.,  0.],
+                [ 0.,  0.,  1.]])
+    """
+    check_tensor(axis_angle, "axis_angle", (..., 3))
+    x = (axis_angle * axis_angle).sum(-1)
+    a = SIN_OVER_THETA(x)
+    b = ONE_MINUS_COS_OVER_THETA2(x)
+    return _combine(axis_angle, 1.0 - b * x, a, b)
+
+
+def so3_log(rotation: torch.Tensor) -> torch.Tensor:
+    r"""The logarithm map: rotation matrices to axis-angle vectors with angle in [0, pi].
+
+    With :math:`c = (\operatorname{tr}R - 1)/2 = \cos\theta` and
+    :math:`v = \operatorname{vee}(R) = \sin\theta\, a` (unit axis :math:`a`), three branches:
+
+    - :math:`c \ge 0`, :math:`\theta` away from 0: :math:`\omega = \operatorname{atan2}(|v|, c)\,
+      v / |v|`;
+    - :math:`\theta` near 0: :math:`\omega = (\theta/\sin\theta)\, v`, with
+      :math:`\theta / \sin\theta = \arcsin(s)/s` as a series in :math:`s^2 = |v|^2`;
+    - :math:`c < 0` (:math:`\theta > \pi/2`), its own branch: there :math:`v` loses accuracy
+      and vanishes at pi, so the axis is read from the symmetric part,
+      :math:`(R + R^\top)/2 - cI = (1 - c)\, a a^\top`, as its column with the largest
+      diagonal entry (whose norm is at least :math:`1/\sqrt3`), given the sign of :math:`v`;
+      then :math:`\theta = \operatorname{atan2}(a \cdot v, c)`.
+
+    Args:
+        rotation: (..., 3, 3) rotation matrices.
+
+    Returns:
+        (..., 3) axis-angle vectors, norm in [0, pi].
+
+    Note:
+        At :math:`\theta = 0` it returns zero with gradient ``vee`` (exact). At
+        :math:`\theta = \pi` the axis sign is ambiguous; it returns :math:`+\pi a` for the
+        axis :math:`a` whose largest component is positive, with finite gradients (the map
+        itself is discontinuous there, so no gradient is "the" gradient). The series
+        threshold on :math:`|v|^2` is derived per dtype as in ``ttp.geometry._series``
+        (about 0.13 in float32, 0.0046 in float64).
+
+    Example:
+        >>> w = torch.tensor([0.3, -0.2, 0.1])
+        >>> torch.allclose(so3_log(so3_exp(w)), w)
+        True
+    """
+    check_tensor(rotation, "rotation", (..., 3, 3))
+    R = rotation
+    v = _vee(R)
+    c = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+    s2 = (v * v).sum(-1)
+
+    near_pi = c < 0
+    small = (s2 < ASIN_OVER.threshold(R.dtype)) & ~near_pi
+    general = ~(near_pi | small)
+
+    # theta away from 0 and pi/2 < theta: v / |v| is well defined.
+    n = torch.sqrt(torch.where(general, s2, torch.ones_like(s2)))
+    w_general = (torch.atan2(n, c) / n).unsqueeze(-1) * v
+    # theta near 0.
+    w_small = ASIN_OVER.series(s2).unsqueeze(-1) * v
+    # theta > pi/2: substitute a rotation by pi about x where this branch is not taken.
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=R.dtype, device=R.device))
+    mask = near_pi[..., None, None]
+    S = torch.where(mask, 0.5 * (R + R.transpose(-1, -2)), flip)
+    c_pi = torch.where(near_pi, c, -torch.ones_like(c))
+    v_pi = torch.where(near_pi[..., None], v, torch.zeros_like(v))
+    M = S - c_pi[..., None, None] * eye
+    k = M.diagonal(dim1=-2, dim2=-1).argmax(-1)
+    column = torch.gather(M, -1, k[..., None, None].expand(*k.shape, 3, 1)).squeeze(-1)
+    axis = column / torch.linalg.vector_norm(column, dim=-1, keepdim=True)
+    sin_theta = (axis * v_pi).sum(-1, keepdim=True)
+    sign = torch.where(sin_theta < 0, -torch.ones_like(sin_theta), torch.ones_like(sin_theta))
+    axis = axis * sign
+    w_pi = torch.atan2(sin_theta * sign, c_pi.unsqueeze(-1)) * axis
+
+    out = torch.where(small[..., None], w_small, w_general)
+    return torch.where(near_pi[..., None], w_pi, out)
+
+
+def so3_left_jacobian(axis_angle: torch.Tensor) -> torch.Tensor:
+    r"""The left Jacobian of SO(3): :math:`\exp(\omega + \delta) \approx
+    \exp(J_l(\omega)\delta)\exp(\omega)`.
+
+    .. math::
+        J_l(\omega) = I + \frac{1 - \cos\theta}{\theta^2}\hat\omega
+        + \frac{\theta - \sin\theta}{\theta^3}\hat\omega^2
+
+    Args:
+        axis_angle: (..., 3) axis-angle vectors.
+
+    Returns:
+        (..., 3, 3) Jacobians.
+
+    Note:
+        Equals the identity at :math:`\theta = 0`; coefficients use per-dtype series
+        thresholds as in :func:`so3_exp`.
+
+    Example:
+        >>> so3_left_jacobian(torch.zeros(3))
+        tensor([[1., 0., 0.],
+                [0., 1., 0.],
+                [0., 0., 1.]])
+    """
+    check_tensor(axis_angle, "axis_angle", (..., 3))
+    return _jacobian(axis_angle, sign=1.0)
+
+
+def so3_right_jacobian(axis_angle: torch.Tensor) -> torch.Tensor:
+    r"""The right Jacobian of SO(3): :math:`\exp(\omega + \delta) \approx
+    \exp(\omega)\exp(J_r(\omega)\delta)`; :math:`J_r(\omega) = J_l(-\omega) = J_l(\omega)^\top`.
+
+    Args:
+        axis_angle: (..., 3) axis-angle vectors.
+
+    Returns:
+        (..., 3, 3) Jacobians.
+
+    Note:
+        Equals the identity at :math:`\theta = 0` (see :func:`so3_left_jacobian`).
+
+    Example:
+        >>> w = torch.tensor([0.4, 0.1, -0.3])
+        >>> torch.allclose(so3_right_jacobian(w), so3_left_jacobian(w).T)
+        True
+    """
+    check_tensor(axis_angle, "axis_angle", (..., 3))
+    return _jacobian(axis_angle, sign=-1.0)
+
+
+def so3_left_jacobian_inverse(axis_angle: torch.Tensor) -> torch.Tensor:
+    r"""The inverse of :func:`so3_left_jacobian`, in closed form.
+
+    .. math::
+        J_l^{-1}(\omega) = I - \tfrac12\hat\omega
+        + \Big(\frac{1}{\theta^2} - \frac{1 + \cos\theta}{2\theta\sin\theta}\Big)\hat\omega^2
+
+    Args:
+        axis_angle: (..., 3) axis-angle vectors with angle below 2 pi.
+
+    Returns:
+        (..., 3, 3) inverse Jacobians.
+
+    Note:
+        Identity at :math:`\theta = 0` (series below a per-dtype threshold, see
+        :func:`so3_exp`); finite at :math:`\theta = \pi`, where the coefficient is
+        :math:`1/\pi^2`; singular at :math:`\theta = 2\pi`, which :func:`so3_log` never returns.
+
+    Example:
+        >>> w = torch.tensor([0.4, 0.1, -0.3], dtype=torch.float64)
+        >>> J = so3_left_jacobian(w) @ so3_left_jacobian_inverse(w)
+        >>> torch.allclose(J, torch.eye(3, dtype=torch.float64))
+        True
+    """
+    check_tensor(axis_angle, "axis_angle", (..., 3))
+    return _jacobian_inverse(axis_angle, sign=1.0)
+
+
+def so3_right_jacobian_inverse(axis_angle: torch.Tensor) -> torch.Tensor:
+    r"""The inverse of :func:`so3_right_jacobian`: :math:`J_r^{-1}(\omega) = J_l^{-1}(-\omega)`.
+
+    Args:
+        axis_angle: (..., 3) axis-angle vectors with angle below 2 pi.
+
+    Returns:
+        (..., 3, 3) inverse Jacobians.
+
+    Note:
+        As :func:`so3_left_jacobian_inverse`: identity at 0, finite at pi, singular at 2 pi.
+
+    Example:
+        >>> w = torch.tensor([0.4, 0.1, -0.3], dtype=torch.float64)
+        >>> J = so3_right_jacobian(w) @ so3_right_jacobian_inverse(w)
+        >>> torch.allclose(J, torch.eye(3, dtype=torch.float64))
+        True
+    """
+    check_tensor(axis_angle, "axis_angle", (..., 3))
+    return _jacobian_inverse(axis_angle, sign=-1.0)
+
+
+def _jacobian(w: torch.Tensor, sign: float) -> torch.Tensor:
+    x = (w * w).sum(-1)
+    b = ONE_MINUS_COS_OVER_THETA2(x)
+    c = THETA_MINUS_SIN_OVER_THETA3(x)
+    return _combine(w, 1.0 - c * x, sign * b, c)
+
+
+def _jacobian_inverse(w: torch.Tensor, sign: float) -> torch.Tensor:
+    x = (w * w).sum(-1)
+    d = INVERSE_JACOBIAN_COEFFICIENT(x)
+    return _combine(w, 1.0 - d * x, torch.full_like(x, -0.5 * sign), d)
+
+
+def geodesic_distance(rotation1: torch.Tensor, rotation2: torch.Tensor) -> torch.Tensor:
+    r"""The angle of the relative rotation :math:`R_1^\top R_2`, in [0, pi] radians.
+
+    .. math::
+        d(R_1, R_2) = \operatorname{atan2}\big(|\operatorname{vee}(R_1^\top R_2)|,\;
+        (\operatorname{tr}(R_1^\top R_2) - 1)/2\big)
+
+    ``atan2`` keeps full precision at both ends, where ``acos`` of the trace loses half the
+    digits (an angle of 1e-8 comes out as 0 in float64 through ``acos``).
+
+    Args:
+        rotation1: (..., 3, 3) rotation matrices.
+        rotation2: (..., 3, 3) rotation matrices, broadcastable against ``rotation1``.
+
+    Returns:
+        (...,) angles in radians.
+
+    Note:
+        The distance is not differentiable where it is 0 or pi (like :math:`|x|`); there the
+        gradient returned is the zero subgradient of the sine part, finite either way.
+
+    Example:
+        >>> R = so3_exp(torch.tensor([0.0, 0.0, 0.5]))
+        >>> geodesic_distance(R, torch.eye(3))
+        tensor(0.5000)
+    """
+    check_tensor(rotation1, "rotation1", (..., 3, 3))
+    check_tensor(rotation2, "rotation2", (..., 3, 3))
+    if rotation1.dtype != rotation2.dtype:
+        raise TypeError(
+            f"rotation2: expected dtype {rotation1.dtype} like rotation1, got {rotation2.dtype}"
+        )
+    relative = rotation1.transpose(-1, -2) @ rotation2
+    v = _vee(relative)
+    c = 0.5 * (relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+    return torch.atan2(safe_norm((v * v).sum(-1)), c)
+
+
+def random_rotation(
+    batch_shape: int | tuple[int, ...] = (),
+    *,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    r"""Rotations drawn uniformly (Haar measure) from SO(3).
+
+    A 4-vector of independent standard normals, normalised, is uniform on the unit sphere
+    :math:`S^3`, and its rotation is uniform on SO(3).
+
+    Args:
+        batch_shape: the leading shape of the output (an int for one dimension).
+        generator: the random generator; pass a seeded one for reproducible draws.
+        dtype: the floating dtype (default: ``torch.get_default_dtype()``).
+        device: the device (default: the generator's, else the default device).
+
+    Returns:
+        (*batch_shape, 3, 3) rotation matrices.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> R = random_rotation(5, generator=g)
+        >>> R.shape
+        torch.Size([5, 3, 3])
+        >>> torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand(5, 3, 3), atol=1e-6)
+        True
+    """
+    from .conversions import quaternion_to_matrix
+
+    shape = (batch_shape,) if isinstance(batch_shape, int) else tuple(batch_shape)
+    if any((not isinstance(d, int)) or d < 0 for d in shape):
+        raise ValueError(f"batch_shape: expected non-negative ints, got {batch_shape!r}")
+    dtype = torch.get_default_dtype() if dtype is None else dtype
+    if not dtype.is_floating_point:
+        raise TypeError(f"dtype: expected a floating-point dtype, got {dtype}")
+    if device is None and generator is not None:
+        device = generator.device
+    q = torch.randn((*shape, 4), generator=generator, dtype=dtype, device=device)
+    return quaternion_to_matrix(q)

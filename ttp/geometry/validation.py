@@ -1,0 +1,165 @@
+"""Argument checks shared by every public entry point of ``ttp``.
+
+They read shapes and dtypes only, never tensor values, so they cost nothing on the hot path.
+Value checks (finite, orthonormal) are separate helpers that callers use explicitly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = [
+    "ShapeError",
+    "check_choice",
+    "check_same_batch",
+    "check_tensor",
+    "format_shape",
+]
+
+
+class ShapeError(ValueError):
+    """A tensor argument has the wrong shape. Subclasses :class:`ValueError`."""
+
+
+_ANY = None  # one dimension of any size in a shape spec
+_LEADING = Ellipsis  # any number of leading dimensions (only first in a spec)
+
+
+def format_shape(spec: Sequence[int | str | type(Ellipsis) | None]) -> str:
+    """Render a shape spec such as ``(..., 3, 3)`` or ``("B", "N", 2)`` for messages.
+
+    Example:
+        >>> format_shape((..., 3, 3))
+        '(..., 3, 3)'
+        >>> format_shape(("B", None, 2))
+        '(B, *, 2)'
+    """
+    parts = []
+    for dim in spec:
+        if dim is Ellipsis:
+            parts.append("...")
+        elif dim is None:
+            parts.append("*")
+        else:
+            parts.append(str(dim))
+    return "(" + ", ".join(parts) + (",)" if len(parts) == 1 else ")")
+
+
+def check_tensor(
+    x: object,
+    name: str,
+    shape: Sequence[int | str | type(Ellipsis) | None],
+    *,
+    floating: bool = True,
+    sizes: dict[str, int] | None = None,
+) -> dict[str, int]:
+    """Check that ``x`` is a tensor of the given shape (and a floating dtype).
+
+    Args:
+        x: the argument to check.
+        name: the argument's name, used in the error message.
+        shape: the expected shape. Integers must match exactly; ``None`` matches any size;
+            a string names a size that must agree with earlier uses of the same name (in this
+            call or in ``sizes``); ``...`` as the first entry allows any leading dimensions.
+        floating: require a floating-point dtype (otherwise an integer dtype is required).
+        sizes: named sizes already bound by earlier checks; updated and returned.
+
+    Returns:
+        The dictionary of named sizes, including those bound by this check.
+
+    Raises:
+        TypeError: ``x`` is not a tensor, or its dtype is of the wrong kind.
+        ShapeError: the shape does not match.
+
+    Example:
+        >>> sizes = check_tensor(torch.zeros(4, 10, 3), "points", ("B", "N", 3))
+        >>> sizes
+        {'B': 4, 'N': 10}
+        >>> check_tensor(torch.zeros(4, 9, 2), "uv", ("B", "N", 2), sizes=sizes)
+        Traceback (most recent call last):
+        ...
+        ttp.geometry.validation.ShapeError: uv: expected shape (B, N, 2) with B=4, N=10, ...
+    """
+    sizes = {} if sizes is None else sizes
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if floating and not x.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+    if not floating and (x.is_floating_point() or x.is_complex() or x.dtype == torch.bool):
+        raise TypeError(f"{name}: expected an integer tensor, got dtype {x.dtype}")
+
+    spec = list(shape)
+    leading = bool(spec) and spec[0] is Ellipsis
+    fixed = spec[1:] if leading else spec
+    actual = tuple(x.shape)
+    ok = len(actual) >= len(fixed) if leading else len(actual) == len(fixed)
+    bound = dict(sizes)
+    if ok:
+        tail = actual[len(actual) - len(fixed) :]
+        for want, got in zip(fixed, tail, strict=True):
+            if want is None:
+                continue
+            if isinstance(want, str):
+                if bound.setdefault(want, got) != got:
+                    ok = False
+                    break
+            elif want != got:
+                ok = False
+                break
+    if not ok:
+        named = {k: v for k, v in sizes.items() if k in fixed}
+        hint = " with " + ", ".join(f"{k}={v}" for k, v in named.items()) if named else ""
+        raise ShapeError(
+            f"{name}: expected shape {format_shape(spec)}{hint}, got {format_shape(actual)}"
+        )
+    sizes.update(bound)
+    return sizes
+
+
+def check_same_batch(tensors: dict[str, torch.Tensor], *, dims: int) -> None:
+    """Check that tensors share dtype, device and their leading batch dimensions.
+
+    Args:
+        tensors: argument name -> tensor, all already shape-checked.
+        dims: how many trailing dimensions of each tensor are not batch dimensions, in the
+            order of ``tensors`` (an int applies to all).
+
+    Raises:
+        ShapeError: the batch dimensions differ.
+        TypeError: the dtypes or devices differ.
+    """
+    items = list(tensors.items())
+    first_name, first = items[0]
+    first_batch = first.shape[: first.ndim - dims]
+    for name, t in items[1:]:
+        if t.dtype != first.dtype:
+            raise TypeError(
+                f"{name}: expected dtype {first.dtype} like {first_name}, got {t.dtype}"
+            )
+        if t.device != first.device:
+            raise TypeError(
+                f"{name}: expected device {first.device} like {first_name}, got {t.device}"
+            )
+        batch = t.shape[: t.ndim - dims]
+        if batch != first_batch:
+            raise ShapeError(
+                f"{name}: expected batch dimensions {format_shape(tuple(first_batch))} "
+                f"like {first_name}, got {format_shape(tuple(batch))}"
+            )
+
+
+def check_choice(value: object, name: str, choices: Sequence[object]) -> None:
+    """Raise a :class:`ValueError` listing the valid choices when ``value`` is not one of them.
+
+    Example:
+        >>> check_choice("lm", "method", ("lm", "alternate"))
+        >>> check_choice("gd", "method", ("lm", "alternate"))
+        Traceback (most recent call last):
+        ...
+        ValueError: method: expected one of 'lm', 'alternate', got 'gd'
+    """
+    if value not in choices:
+        valid = ", ".join(repr(c) for c in choices)
+        raise ValueError(f"{name}: expected one of {valid}, got {value!r}")
