@@ -1,0 +1,50 @@
+"""Input builders shared by the tests and the benchmarks (PyTorch3D style)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ttp.geometry import random_rotation, so3_exp
+
+#: angles where SO(3) maps are singular or switch branch (the threshold ones are added per dtype)
+HARD_ANGLES = (0.0, 1e-8, 1e-4, 0.5, math.pi / 2, math.pi - 1e-6, math.pi)
+
+
+def random_axis_angles(
+    n: int,
+    *,
+    max_angle: float = math.pi,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """(n, 3) axis-angle vectors with uniformly random axes and angles in [0, max_angle)."""
+    axis = torch.randn(n, 3, generator=generator, dtype=torch.float64)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    angle = torch.rand(n, 1, generator=generator, dtype=torch.float64) * max_angle
+    return (axis * angle).to(dtype)
+
+
+def axis_angles_at(
+    angles, *, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64
+) -> torch.Tensor:
+    """(len(angles), 3) axis-angle vectors with random axes and the given angles."""
+    angles = torch.as_tensor(angles, dtype=torch.float64)
+    axis = torch.randn(angles.shape[0], 3, generator=generator, dtype=torch.float64)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    return (axis * angles[:, None]).to(dtype)
+
+
+def random_rotations(
+    n: int, *, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """(n, 3, 3) uniformly random rotations."""
+    return random_rotation(n, generator=generator, dtype=dtype)
+
+
+def rotations_at(
+    angles, *, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64
+) -> torch.Tensor:
+    """(len(angles), 3, 3) rotations by the given angles about random axes."""
+    return so3_exp(axis_angles_at(angles, generator=generator, dtype=torch.float64)).to(dtype)

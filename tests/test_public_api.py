@@ -1,0 +1,73 @@
+"""The documented public names exist (a test that the public API has not lost a name)."""
+
+from __future__ import annotations
+
+import importlib
+
+import pytest
+
+#: the names other projects import; removing one is a breaking change
+PUBLIC = {
+    "ttp.geometry": [
+        "LoopSubdivision",
+        "ShapeError",
+        "WeakPerspectiveCamera",
+        "axis_angle_to_matrix",
+        "axis_angle_to_quaternion",
+        "check_tensor",
+        "face_areas",
+        "face_normals",
+        "geodesic_distance",
+        "keypoint_matrix",
+        "load_keypoints",
+        "load_mesh",
+        "loop_subdivide",
+        "matrix_to_axis_angle",
+        "matrix_to_quaternion",
+        "matrix_to_rotation_6d",
+        "mesh_edges",
+        "normalize_verts",
+        "quaternion_to_axis_angle",
+        "quaternion_to_matrix",
+        "random_rotation",
+        "rotation_6d_to_matrix",
+        "so3_exp",
+        "so3_hat",
+        "so3_left_jacobian",
+        "so3_left_jacobian_inverse",
+        "so3_log",
+        "so3_right_jacobian",
+        "so3_right_jacobian_inverse",
+        "so3_vee",
+        "standardize_quaternion",
+        "vertex_adjacency",
+        "vertex_normals",
+    ],
+    "ttp.solvers": [],
+    "ttp.render": [],
+    "ttp.losses": [],
+    "ttp.metrics": [],
+    "ttp.models": [],
+    "ttp.data": [],
+}
+
+
+@pytest.mark.parametrize("module", sorted(PUBLIC))
+def test_public_names_exist(module: str) -> None:
+    mod = importlib.import_module(module)
+    missing = [name for name in PUBLIC[module] if not hasattr(mod, name)]
+    assert not missing, f"{module} lost {missing}"
+
+
+@pytest.mark.parametrize("module", sorted(PUBLIC))
+def test_all_lists_exactly_the_public_names(module: str) -> None:
+    mod = importlib.import_module(module)
+    assert sorted(mod.__all__) == sorted(PUBLIC[module])
+    for name in mod.__all__:
+        assert getattr(mod, name).__doc__, f"{module}.{name} has no docstring"
+
+
+def test_subpackages_listed() -> None:
+    import ttp
+
+    assert sorted(ttp.SUBPACKAGES) == sorted(m.split(".")[1] for m in PUBLIC)
