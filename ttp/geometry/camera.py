@@ -66,6 +66,11 @@ class WeakPerspectiveCamera:
 
     def _check_points(self, points: torch.Tensor) -> None:
         check_tensor(points, "points", ("B", None, 3), sizes={"B": self.batch_size})
+        if points.dtype != self.rotation.dtype or points.device != self.rotation.device:
+            raise TypeError(
+                f"points: expected dtype {self.rotation.dtype} on {self.rotation.device} "
+                f"like the camera, got {points.dtype} on {points.device}"
+            )
 
     def transform_points(self, points: torch.Tensor) -> torch.Tensor:
         """Points to (x, y) in NDC and depth, the input the rasteriser takes.

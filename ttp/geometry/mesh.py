@@ -59,9 +59,10 @@ def load_mesh(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Load a triangle mesh (OBJ, OFF, PLY, STL, ...) with trimesh, keeping the vertex order.
 
-    The file is read with ``process=False``, so vertices are neither merged nor reordered and
-    vertex indices in the file (keypoints, correspondences) stay valid. An OBJ with texture
-    coordinates may still list a position once per UV seam copy, as the file does.
+    The file is read with ``process=False, maintain_order=True``, so vertices are neither
+    merged, dropped (even when no face uses them) nor reordered, and vertex indices in the
+    file (keypoints, correspondences) stay valid. Texture coordinates are not read, so an OBJ
+    with UV seams keeps one vertex per position line.
 
     Args:
         path: the mesh file.
@@ -80,7 +81,7 @@ def load_mesh(
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"path: no mesh file at {path!r}")
-    mesh = trimesh.load(path, force="mesh", process=False)
+    mesh = trimesh.load(path, force="mesh", process=False, maintain_order=True)
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"path: {path!r} holds no triangle mesh")
     verts = torch.as_tensor(mesh.vertices, dtype=dtype, device=device)
@@ -276,7 +277,9 @@ def loop_subdivide(verts: torch.Tensor, faces: torch.Tensor) -> LoopSubdivision:
     :math:`(1 - k\beta) v + \beta\sum_j v_j` with
     :math:`\beta = \frac1k\big(\frac58 - (\frac38 + \frac14\cos\frac{2\pi}k)^2\big)`, a boundary
     vertex to :math:`\frac34 v + \frac18(b_1 + b_2)` over its two boundary neighbours. An edge
-    shared by more than two faces is treated as a boundary (crease) edge.
+    shared by more than two faces is treated as a boundary (crease) edge, and a vertex on more
+    than two such edges (where seams meet) is a corner that stays in place (Hoppe et al. 1994),
+    so that every row of the weights sums to one.
 
     The step is linear, so it is returned as a sparse matrix too: transfer any per-vertex
     attribute with ``subdivision.weights @ attribute``.
@@ -335,9 +338,14 @@ def _loop_weights(faces: torch.Tensor, num_verts: int) -> tuple[torch.Tensor, to
     k = valence.clamp(min=1)
     beta = (0.625 - (0.375 + 0.25 * torch.cos(2 * math.pi / k)) ** 2) / k
     boundary_edges = edges[~interior]
-    on_boundary = torch.zeros(n, dtype=torch.bool, device=device)
-    on_boundary[boundary_edges.reshape(-1)] = True
+    crease_count = torch.zeros(n, dtype=torch.int64, device=device)
+    crease_count.index_add_(
+        0, boundary_edges.reshape(-1), torch.ones_like(boundary_edges.reshape(-1))
+    )
+    on_boundary = crease_count > 0
+    corner = crease_count > 2  # where seams meet: kept in place (Hoppe et al.'s corner rule)
     centre = torch.where(on_boundary, 0.75, 1.0 - valence * beta)
+    centre = torch.where(corner, 1.0, centre)
     vertex_ids = torch.arange(n, device=device)
     rows.append(vertex_ids)
     cols.append(vertex_ids)
@@ -347,9 +355,11 @@ def _loop_weights(faces: torch.Tensor, num_verts: int) -> tuple[torch.Tensor, to
     rows += [edges[inner, 0], edges[inner_rev, 1]]
     cols += [edges[inner, 1], edges[inner_rev, 0]]
     vals += [beta[edges[inner, 0]], beta[edges[inner_rev, 1]]]
-    rows += [boundary_edges[:, 0], boundary_edges[:, 1]]
-    cols += [boundary_edges[:, 1], boundary_edges[:, 0]]
-    vals += [torch.full((boundary_edges.shape[0],), 0.125, dtype=torch.float64, device=device)] * 2
+    for a, b in ((0, 1), (1, 0)):
+        smooth = ~corner[boundary_edges[:, a]]
+        rows.append(boundary_edges[smooth, a])
+        cols.append(boundary_edges[smooth, b])
+        vals.append(torch.full((int(smooth.sum()),), 0.125, dtype=torch.float64, device=device))
 
     index = torch.stack((torch.cat(rows), torch.cat(cols)))
     weights = torch.sparse_coo_tensor(

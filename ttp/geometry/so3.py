@@ -383,7 +383,7 @@ def random_rotation(
         device: the device (default: the generator's, else the default device).
 
     Returns:
-        (*batch_shape, 3, 3) rotation matrices.
+        ``(*batch_shape, 3, 3)`` rotation matrices.
 
     Example:
         >>> g = torch.Generator().manual_seed(0)

@@ -1,0 +1,133 @@
+"""Sphinx configuration for the ttp documentation.
+
+Build (warnings are errors; a broken reference fails the build)::
+
+    .venv/bin/python -m sphinx -W --keep-going -b html docs docs/_build/html
+
+and run the examples of the narrative pages with the doctest builder::
+
+    .venv/bin/python -m sphinx -W --keep-going -b doctest docs docs/_build/doctest
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import sys
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parent
+ROOT = DOCS.parent
+# Import the working tree's ttp even where it is not installed.
+sys.path.insert(0, str(ROOT))
+
+import ttp  # noqa: E402
+
+project = "ttp"
+author = "the ttp authors"
+copyright = "the ttp authors"
+release = ttp.__version__
+version = ".".join(release.split(".")[:2])
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.autosummary",
+    "sphinx.ext.doctest",
+    "sphinx.ext.intersphinx",
+    "sphinx.ext.mathjax",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.viewcode",
+]
+
+templates_path = ["_templates"]
+exclude_patterns = ["_build", "_inventories", "Thumbs.db", ".DS_Store"]
+root_doc = "index"
+default_role = "code"  # single backticks are literal code, never a dangling reference
+
+# A reference that does not resolve is an error (with -W).
+nitpicky = True
+nitpick_ignore: list[tuple[str, str]] = []
+
+# -- autodoc / autosummary ---------------------------------------------------------------------
+# api/index.rst generates one stub page per subpackage and per public name into api/generated/
+# (gitignored). They are written afresh on every build: a stub left over from a name that has
+# since been renamed or removed would otherwise fail the -W build.
+shutil.rmtree(DOCS / "api" / "generated", ignore_errors=True)
+autosummary_generate = True
+autosummary_ignore_module_all = False  # a subpackage page lists exactly its __all__
+autosummary_imported_members = False
+autodoc_default_options = {"member-order": "bysource"}
+# Type hints go into the parameter descriptions, where every name they use resolves through the
+# local intersphinx inventories; "documented" keeps undocumented parameters out.
+autodoc_typehints = "description"
+autodoc_typehints_description_target = "documented_params"
+autodoc_typehints_format = "short"
+autodoc_preserve_defaults = True
+autoclass_content = "class"
+
+# -- napoleon (Google style) -------------------------------------------------------------------
+napoleon_google_docstring = True
+napoleon_numpy_docstring = False
+napoleon_include_init_with_doc = False
+napoleon_use_rtype = False
+napoleon_preprocess_types = True
+
+# -- doctest: only the explicit ``.. doctest::`` blocks of the narrative pages --------------------
+# The docstring examples (plain ``>>>`` blocks) are run by pytest --doctest-modules already, with
+# the option flags of pyproject.toml; running them twice with other flags would only disagree.
+doctest_test_doctest_blocks = ""
+doctest_global_setup = "import torch"
+
+# -- intersphinx, offline ----------------------------------------------------------------------
+# The inventories are small local files written by _inventories/make_inventories.py; the links
+# they produce point at the real public pages.
+intersphinx_mapping = {
+    "python": ("https://docs.python.org/3", "_inventories/python.inv"),
+    "torch": ("https://pytorch.org/docs/stable", "_inventories/torch.inv"),
+    "numpy": ("https://numpy.org/doc/stable", "_inventories/numpy.inv"),
+}
+
+# -- HTML --------------------------------------------------------------------------------------
+html_theme = "alabaster"
+html_title = f"ttp {release}"
+html_static_path: list[str] = []
+html_theme_options = {
+    "description": "Differentiable geometry for correspondence-driven 3D reconstruction",
+    "fixed_sidebar": True,
+    "sidebar_collapse": True,
+}
+html_sidebars = {"**": ["about.html", "navigation.html", "relations.html", "searchbox.html"]}
+
+
+def _skip_namedtuple_fields(app, what, name, obj, skip, options):
+    """Leave NamedTuple fields to the class docstring's ``Attributes:`` section.
+
+    Their own docstrings are only "Alias for field number k", and documenting them as members as
+    well as in ``Attributes:`` would describe each one twice.
+    """
+    if what == "class" and (getattr(obj, "__doc__", None) or "").startswith(
+        "Alias for field number"
+    ):
+        return True
+    return None
+
+
+# ``(*batch_shape, 3, 3)``: in shape notation a star right after the opening parenthesis starts
+# no emphasis, but reST reads it as one ("Inline emphasis start-string without end-string").
+_SHAPE_STAR = re.compile(r"(?<=\()\*(?=[A-Za-z_]\w*,)")
+
+
+def _escape_shape_stars(app, what, name, obj, options, lines):
+    """Escape the star of a ``(*batch, ...)`` shape in a docstring (see ``_SHAPE_STAR``).
+
+    Only outside double-backquoted inline literals, where the backslash would show.
+    """
+    for i, line in enumerate(lines):
+        parts = line.split("``")
+        parts[::2] = [_SHAPE_STAR.sub(r"\\*", part) for part in parts[::2]]
+        lines[i] = "``".join(parts)
+
+
+def setup(app):
+    app.connect("autodoc-skip-member", _skip_namedtuple_fields)
+    app.connect("autodoc-process-docstring", _escape_shape_stars)
