@@ -90,6 +90,11 @@ def _asin_over(x: torch.Tensor) -> torch.Tensor:
     return torch.asin(s.clamp(max=1.0)) / s
 
 
+def _atan_over(x: torch.Tensor) -> torch.Tensor:
+    t = _sqrt(x)
+    return torch.atan(t) / t
+
+
 def _cos_half(x: torch.Tensor) -> torch.Tensor:
     return torch.cos(0.5 * _sqrt(x))
 
@@ -126,6 +131,9 @@ ASIN_OVER = SeriesFunction(
     _asin_over,
     [math.factorial(2 * k) / (4**k * math.factorial(k) ** 2 * (2 * k + 1)) for k in range(6)],
 )
+#: ``atan(t) / t`` as a function of ``x = t^2`` (so3_log's small-angle branch, with
+#: ``t = |v| / c = tan(theta)``, the same function as its closed form off the manifold too)
+ATAN_OVER = SeriesFunction(_atan_over, _alternating([2 * k + 1 for k in range(6)]))
 #: ``cos(theta / 2)``
 COS_HALF = SeriesFunction(_cos_half, _alternating([4**k * math.factorial(2 * k) for k in range(6)]))
 #: ``sin(theta / 2) / theta``

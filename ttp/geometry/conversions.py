@@ -203,6 +203,7 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
         >>> axis_angle_to_matrix(torch.zeros(2, 3)).shape
         torch.Size([2, 3, 3])
     """
+    check_tensor(axis_angle, "axis_angle", (..., 3))
     return so3_exp(axis_angle)
 
 
@@ -213,6 +214,7 @@ def matrix_to_axis_angle(matrix: torch.Tensor) -> torch.Tensor:
         >>> matrix_to_axis_angle(torch.eye(3))
         tensor([0., 0., 0.])
     """
+    check_tensor(matrix, "matrix", (..., 3, 3))
     return so3_log(matrix)
 
 

@@ -12,14 +12,14 @@ from __future__ import annotations
 import torch
 
 from ._series import (
-    ASIN_OVER,
+    ATAN_OVER,
     INVERSE_JACOBIAN_COEFFICIENT,
     ONE_MINUS_COS_OVER_THETA2,
     SIN_OVER_THETA,
     THETA_MINUS_SIN_OVER_THETA3,
     safe_norm,
 )
-from .validation import check_tensor
+from .validation import ShapeError, check_tensor
 
 __all__ = [
     "geodesic_distance",
@@ -151,8 +151,10 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
 
     - :math:`c \ge 0`, :math:`\theta` away from 0: :math:`\omega = \operatorname{atan2}(|v|, c)\,
       v / |v|`;
-    - :math:`\theta` near 0: :math:`\omega = (\theta/\sin\theta)\, v`, with
-      :math:`\theta / \sin\theta = \arcsin(s)/s` as a series in :math:`s^2 = |v|^2`;
+    - :math:`\theta` near 0: the same function written as
+      :math:`\omega = \frac{\arctan(\tau)}{\tau}\,\frac{v}{c}` with :math:`\tau^2 = |v|^2/c^2`,
+      the ratio as a series in :math:`\tau^2` (so values and Euclidean gradients agree on both
+      sides of the switch, off the manifold too);
     - :math:`c < 0` (:math:`\theta > \pi/2`), its own branch: there :math:`v` loses accuracy
       and vanishes at pi, so the axis is read from the symmetric part,
       :math:`(R + R^\top)/2 - cI = (1 - c)\, a a^\top`, as its column with the largest
@@ -170,8 +172,10 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
         :math:`\theta = \pi` the axis sign is ambiguous; it returns :math:`+\pi a` for the
         axis :math:`a` whose largest component is positive, with finite gradients (the map
         itself is discontinuous there, so no gradient is "the" gradient). The series
-        threshold on :math:`|v|^2` is derived per dtype as in ``ttp.geometry._series``
-        (about 0.13 in float32, 0.0046 in float64).
+        threshold on :math:`\tau^2` is derived per dtype as in ``ttp.geometry._series``
+        (about 0.10 in float32, 0.0037 in float64). The gradient's component along the
+        manifold is continuous everywhere but at pi; its off-manifold component (for inputs
+        that are not rotations) changes where the third branch takes over, at pi/2.
 
     Example:
         >>> w = torch.tensor([0.3, -0.2, 0.1])
@@ -185,14 +189,15 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
     s2 = (v * v).sum(-1)
 
     near_pi = c < 0
-    small = (s2 < ASIN_OVER.threshold(R.dtype)) & ~near_pi
+    small = (s2 < ATAN_OVER.threshold(R.dtype) * c * c) & ~near_pi
     general = ~(near_pi | small)
 
     # theta away from 0 and pi/2 < theta: v / |v| is well defined.
     n = torch.sqrt(torch.where(general, s2, torch.ones_like(s2)))
     w_general = (torch.atan2(n, c) / n).unsqueeze(-1) * v
-    # theta near 0.
-    w_small = ASIN_OVER.series(s2).unsqueeze(-1) * v
+    # theta near 0 (c > 0 there): atan2(n, c) / n = atan(tau) / (tau c), tau = n / c.
+    c_small = torch.where(small, c, torch.ones_like(c))
+    w_small = (ATAN_OVER.series(s2 / (c_small * c_small)) / c_small).unsqueeze(-1) * v
     # theta > pi/2: substitute a rotation by pi about x where this branch is not taken.
     eye = torch.eye(3, dtype=R.dtype, device=R.device)
     flip = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=R.dtype, device=R.device))
@@ -358,6 +363,13 @@ def geodesic_distance(rotation1: torch.Tensor, rotation2: torch.Tensor) -> torch
         raise TypeError(
             f"rotation2: expected dtype {rotation1.dtype} like rotation1, got {rotation2.dtype}"
         )
+    try:
+        torch.broadcast_shapes(rotation1.shape[:-2], rotation2.shape[:-2])
+    except RuntimeError:
+        raise ShapeError(
+            f"rotation2: expected batch dimensions broadcastable with rotation1's "
+            f"{tuple(rotation1.shape[:-2])}, got {tuple(rotation2.shape[:-2])}"
+        ) from None
     relative = rotation1.transpose(-1, -2) @ rotation2
     v = _vee(relative)
     c = 0.5 * (relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
@@ -395,12 +407,19 @@ def random_rotation(
     """
     from .conversions import quaternion_to_matrix
 
-    shape = (batch_shape,) if isinstance(batch_shape, int) else tuple(batch_shape)
-    if any((not isinstance(d, int)) or d < 0 for d in shape):
+    if isinstance(batch_shape, int):
+        shape = (batch_shape,)
+    elif isinstance(batch_shape, (tuple, list, torch.Size)):
+        shape = tuple(batch_shape)
+    else:
+        raise TypeError(
+            f"batch_shape: expected an int or a tuple of ints, got {type(batch_shape).__name__}"
+        )
+    if any((not isinstance(d, int)) or isinstance(d, bool) or d < 0 for d in shape):
         raise ValueError(f"batch_shape: expected non-negative ints, got {batch_shape!r}")
     dtype = torch.get_default_dtype() if dtype is None else dtype
-    if not dtype.is_floating_point:
-        raise TypeError(f"dtype: expected a floating-point dtype, got {dtype}")
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"dtype: expected a floating-point torch.dtype, got {dtype!r}")
     if device is None and generator is not None:
         device = generator.device
     q = torch.randn((*shape, 4), generator=generator, dtype=dtype, device=device)
