@@ -1,0 +1,171 @@
+"""The solve shared by the pose-only and the pose-and-deformation solvers: initialise, run
+Levenberg-Marquardt (native or Theseus), check well-posedness, attach the implicit backward."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from ttp.geometry import random_rotation
+
+from . import _weak_perspective as wp
+from ._inputs import Correspondences
+from .implicit import ImplicitSolution
+
+SCALE_MODES = ("joint", "std")
+BACKENDS = ("native", "theseus")
+INITS = ("closed_form", "random", "identity")
+
+
+class Solved(NamedTuple):
+    rotation: torch.Tensor  # (B, 3, 3)
+    translation: torch.Tensor  # (B, 2)
+    scale: torch.Tensor  # (B,)
+    coefficients: torch.Tensor  # (B, K)
+    converged: torch.Tensor  # (B,) bool
+    iterations: torch.Tensor  # (B,) int64
+
+
+def fixed_similarity(data: Correspondences) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's fixed camera centre and scale: the visibility-weighted mean of u and the
+    pooled standard deviation of its coordinates (``torch.std`` of u, weighted), as log-scale.
+    Differentiable in u and v."""
+    v = data.visibility
+    total = v.sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
+    mean = (v[..., None] * data.points2d).sum(1) / total[:, None]
+    centred = data.points2d - mean[:, None]
+    var = (v * (centred * centred).sum(-1)).sum(-1) / (2 * total)
+    return mean, 0.5 * torch.log(var.clamp(min=torch.finfo(v.dtype).tiny))
+
+
+def free_mask(num_modes: int, scale_mode: str, device: torch.device) -> torch.Tensor:
+    """(6 + K,) the solved local coordinates: rotation always, translation and scale unless
+    held at the paper's fixed values, and every coefficient."""
+    free = torch.ones(6 + num_modes, dtype=torch.bool, device=device)
+    free[3:6] = scale_mode == "joint"
+    return free
+
+
+def well_posed(data: Correspondences, hessian: torch.Tensor) -> torch.Tensor:
+    """(B,) whether the solve is determined: at least 4 effective points (Kish's
+    ``(sum v)^2 / sum v^2``) and a Gauss-Newton model whose correlation form (unit diagonal) has
+    its smallest eigenvalue above ``sqrt(eps)`` (collinear or coincident points, or a mode that
+    the visible points cannot see, make it singular)."""
+    v = data.visibility
+    eps = torch.finfo(v.dtype).eps
+    effective = v.sum(-1) ** 2 / (v * v).sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
+    d = hessian.diagonal(dim1=-2, dim2=-1).clamp(min=torch.finfo(v.dtype).tiny).rsqrt()
+    correlation = d[:, :, None] * hessian * d[:, None, :]
+    smallest = torch.linalg.eigvalsh(correlation)[:, 0]
+    return (effective >= 4 - 1e-6) & (smallest > eps**0.5)
+
+
+def ridge_coefficients(
+    data: Correspondences, rotation: torch.Tensor, translation: torch.Tensor, scale: torch.Tensor
+) -> torch.Tensor:
+    r"""(B, K) the ridge solution for c with the camera fixed (differentiable in everything).
+
+    .. math::
+        c = \Big(\sum_i v_i M_i^\top M_i + \gamma I\Big)^{-1} \sum_i v_i M_i^\top
+        \big(u_i - t - s (R T_i)_{xy}\big), \qquad M_i = s\,(R B_i)_{xy}
+
+    solved by a batched Cholesky factorisation (a relative jitter of ``eps`` times the mean
+    diagonal keeps it defined when ``gamma = 0`` and a mode is invisible).
+    """
+    k = data.num_modes
+    if k == 0:
+        return data.points2d.new_zeros(data.points2d.shape[0], 0)
+    Rt = rotation.transpose(-1, -2)
+    M = scale[:, None, None, None] * (data.basis @ Rt.unsqueeze(1))[..., :2]  # (B, K, N, 2)
+    M = M.permute(0, 2, 3, 1)  # (B, N, 2, K)
+    r0 = data.points2d - translation[:, None] - scale[:, None, None] * (data.template @ Rt)[..., :2]
+    vM = data.visibility[..., None, None] * M
+    normal = torch.einsum("bnik,bnil->bkl", vM, M)
+    rhs = torch.einsum("bnik,bni->bk", vM, r0)
+    gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
+    eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
+    jitter = torch.finfo(normal.dtype).eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1)
+    system = normal + (gamma + jitter[:, None] + torch.finfo(normal.dtype).tiny)[..., None] * eye
+    L = torch.linalg.cholesky(system)
+    return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+
+
+def initial_state(
+    data: Correspondences,
+    *,
+    init: str,
+    scale_mode: str,
+    generator: torch.Generator | None,
+    rounds: int = 3,
+) -> wp.State:
+    """The start of the LM solve (no autograd graph). ``closed_form`` alternates the affine
+    camera fit with the ridge solve ``rounds`` times (once when rigid)."""
+    batch, k = data.points2d.shape[0], data.num_modes
+    dtype, device = data.points2d.dtype, data.points2d.device
+    c = data.points2d.new_zeros(batch, k)
+    mean, log_std = fixed_similarity(data)
+    if init == "closed_form":
+        for _ in range(rounds if k else 1):
+            points = wp.shape_points(wp.State(None, None, None, c), data)
+            R, t, s = wp.closed_form_pose(data.points2d, points, data.visibility)
+            if k:
+                c = ridge_coefficients(data, R, t, s)
+        log_s = s.log()
+    else:
+        if init == "random":
+            R = random_rotation(batch, generator=generator, dtype=dtype).to(device)
+        else:
+            R = torch.eye(3, dtype=dtype, device=device).expand(batch, 3, 3).clone()
+        t, log_s = mean, log_std
+    if scale_mode == "std":
+        t, log_s = mean, log_std
+    return wp.State(R, t, log_s, c)
+
+
+def solve(
+    data: Correspondences,
+    *,
+    scale_mode: str,
+    init: str,
+    backend: str,
+    max_iters: int,
+    tol: float | None,
+    generator: torch.Generator | None,
+) -> Solved:
+    """Solve for (R, t, s, c) (c empty when rigid) and return differentiable outputs."""
+    free = free_mask(data.num_modes, scale_mode, data.points2d.device)
+    tol = wp.default_tolerance(data.points2d.dtype) if tol is None else tol
+    fixed_t, fixed_log_s = fixed_similarity(data)
+    if backend == "theseus":
+        from .theseus_backend import theseus_solve
+
+        return theseus_solve(
+            data,
+            free=free,
+            init=init,
+            scale_mode=scale_mode,
+            max_iters=max_iters,
+            tol=tol,
+            generator=generator,
+            fixed=(fixed_t, fixed_log_s),
+        )
+
+    with torch.no_grad():
+        detached = Correspondences(*(x.detach() for x in data))
+        start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
+        sol = wp.levenberg_marquardt(start, detached, free, max_iters=max_iters, tol=tol)
+        converged = sol.converged & well_posed(detached, sol.hessian)
+
+    R, t, log_s, c = ImplicitSolution.apply(
+        tuple(bool(f) for f in free),
+        data.points2d,
+        data.visibility,
+        data.template,
+        data.basis,
+        data.gamma,
+        fixed_t,
+        fixed_log_s,
+        *sol.state,
+    )
+    return Solved(R, t, log_s.exp(), c, converged, sol.iterations)

@@ -1,0 +1,136 @@
+r"""The implicit-function backward of the weak-perspective solve.
+
+At a minimiser :math:`\theta^*(\phi)` of :math:`l(\theta, \phi)` the gradient
+:math:`g(\theta^*, \phi) = \nabla_\theta l / 2` vanishes, so by the implicit function theorem
+
+.. math::
+    \frac{\partial\theta^*}{\partial\phi} = -H^{-1}\,\frac{\partial g}{\partial\phi},
+    \qquad H = \nabla^2_\theta\, l/2 \text{ at } \theta^* .
+
+The backward therefore solves one (D x D) linear system per sample, :math:`H\lambda =
+\partial L/\partial\theta^*`, and returns the vector-Jacobian product :math:`-\lambda^\top
+\partial g/\partial\phi`, formed by one autograd pass through the analytic gradient ``g``.
+:math:`H` is the exact Hessian (Gauss-Newton plus the residuals' second-order terms), so the
+gradient is exact for noisy, non-zero-residual problems too, where a Gauss-Newton backward (as
+in Theseus' implicit mode) is only approximate. No Hessian is built by double-backward, no
+NaN is zeroed and no gradient is clipped.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._inputs import Correspondences
+from ._weak_perspective import State, exact_hessian, half_gradient, linearise, restrict
+
+
+def _pseudo_solve(H: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """Solve ``H x = g`` for symmetric ``H`` (B, D, D), dropping eigenvalues below
+    ``eps^(3/4)`` of the largest, so that a singular (degenerate) problem gives a finite,
+    minimum-norm answer."""
+    e, V = torch.linalg.eigh(H)
+    cutoff = torch.finfo(H.dtype).eps ** 0.75 * e.abs().amax(-1, keepdim=True)
+    keep = e.abs() > cutoff
+    inv = torch.where(keep, 1.0 / torch.where(keep, e, torch.ones_like(e)), torch.zeros_like(e))
+    return (V @ (inv * (V.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(
+        -1
+    )
+
+
+def rotation_gradient_to_local(grad_rotation: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
+    r"""(B, 3) the gradient with respect to the left perturbation :math:`\exp(\hat\omega) R` at
+    :math:`\omega = 0`, from the Euclidean gradient (B, 3, 3) of :math:`R`."""
+    G = grad_rotation @ rotation.transpose(-1, -2)
+    return torch.stack(
+        (G[:, 2, 1] - G[:, 1, 2], G[:, 0, 2] - G[:, 2, 0], G[:, 1, 0] - G[:, 0, 1]), dim=-1
+    )
+
+
+class ImplicitSolution(torch.autograd.Function):
+    """Returns a solution of the solve unchanged; its backward is the implicit one.
+
+    Inputs: ``free`` (a tuple of D bools, the solved coordinates), the data ``points2d``,
+    ``visibility``, ``template``, ``basis``, ``gamma``, the held-fixed ``translation`` and
+    ``log_scale`` (ignored where solved), and the (detached) solution ``rotation``,
+    ``translation``, ``log_scale``, ``coefficients``. Outputs: rotation (B, 3, 3), translation
+    (B, 2), log_scale (B,), coefficients (B, K); a held-fixed translation or scale is the
+    corresponding input, passed through.
+    """
+
+    @staticmethod
+    def forward(
+        free,
+        points2d,
+        visibility,
+        template,
+        basis,
+        gamma,
+        translation_in,
+        log_scale_in,
+        rotation,
+        translation,
+        log_scale,
+        coefficients,
+    ):
+        """Pass the solution through (held-fixed translation or scale from their inputs)."""
+        translation_out = translation if free[3] else translation_in
+        log_scale_out = log_scale if free[5] else log_scale_in
+        return (
+            rotation.clone(),
+            translation_out.clone(),
+            log_scale_out.clone(),
+            coefficients.clone(),
+        )
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        """Save the data and the solution for the backward."""
+        free = inputs[0]
+        ctx.free = free
+        ctx.save_for_backward(*inputs[1:8], output[0], output[1], output[2], output[3])
+
+    @staticmethod
+    def backward(ctx, grad_rotation, grad_translation, grad_log_scale, grad_coefficients):
+        """Solve ``H lambda = dL/dtheta`` at the solution and return ``-lambda^T dg/dphi``."""
+        (u, v, T, Bs, gamma, t_in, ls_in, R, t, ls, c) = ctx.saved_tensors
+        free = torch.tensor(ctx.free, dtype=torch.bool, device=u.device)
+        needs = ctx.needs_input_grad[1:8]
+
+        state = State(R, t, ls, c)
+        data = Correspondences(u, v, T, Bs, gamma)
+        with torch.no_grad():
+            H = restrict(exact_hessian(state, data, linearise(state, data)), free)
+            local = torch.cat(
+                (
+                    rotation_gradient_to_local(grad_rotation, R),
+                    grad_translation,
+                    grad_log_scale[:, None],
+                    grad_coefficients,
+                ),
+                dim=-1,
+            )
+            lam = _pseudo_solve(H, restrict(local, free))
+
+        grads: list[torch.Tensor | None] = [None] * 7
+        if any(needs):
+            with torch.enable_grad():
+                leaves = [
+                    x.detach().requires_grad_(n)
+                    for x, n in zip((u, v, T, Bs, gamma, t_in, ls_in), needs, strict=True)
+                ]
+                lu, lv, lT, lB, lg, lt, lls = leaves
+                state_g = State(R, t if ctx.free[3] else lt, ls if ctx.free[5] else lls, c)
+                g = restrict(half_gradient(state_g, Correspondences(lu, lv, lT, lB, lg)), free)
+                wanted = [x for x, n in zip(leaves, needs, strict=True) if n]
+                found = torch.autograd.grad(g, wanted, grad_outputs=-lam, allow_unused=True)
+            it = iter(found)
+            grads = [next(it) if n else None for n in needs]
+            grads = [
+                torch.zeros_like(x) if n and gr is None else gr
+                for x, n, gr in zip((u, v, T, Bs, gamma, t_in, ls_in), needs, grads, strict=True)
+            ]
+        if needs[5] and not ctx.free[3]:
+            grads[5] = grads[5] + grad_translation
+        if needs[6] and not ctx.free[5]:
+            grads[6] = grads[6] + grad_log_scale
+        return (None, *grads, None, None, None, None)

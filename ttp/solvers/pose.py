@@ -1,0 +1,150 @@
+r"""The rigid weak-perspective pose from 2D-3D correspondences: :class:`PoseSolver`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ttp.geometry import WeakPerspectiveCamera
+from ttp.geometry.validation import check_choice
+
+from ._inputs import prepare
+from ._solve import BACKENDS, INITS, SCALE_MODES, solve
+
+__all__ = ["PoseSolution", "PoseSolver"]
+
+
+@dataclass(frozen=True)
+class PoseSolution:
+    """The output of :class:`PoseSolver`.
+
+    Attributes:
+        rotation: (B, 3, 3) object-to-camera rotations.
+        translation: (B, 2) translations, NDC.
+        scale: (B,) scales (positive).
+        projected: (B, N, 2) projections of the 3D points.
+        cost: (B,) the weighted squared reprojection error at the solution.
+        converged: (B,) bool: the solve met its tolerance and the problem was well posed.
+        iterations: (B,) int64 Levenberg-Marquardt iterations taken.
+    """
+
+    rotation: torch.Tensor
+    translation: torch.Tensor
+    scale: torch.Tensor
+    projected: torch.Tensor
+    cost: torch.Tensor
+    converged: torch.Tensor
+    iterations: torch.Tensor
+
+    @property
+    def camera(self) -> WeakPerspectiveCamera:
+        """The solution as a :class:`~ttp.geometry.WeakPerspectiveCamera`."""
+        return WeakPerspectiveCamera(self.rotation, self.translation, self.scale)
+
+
+class PoseSolver(nn.Module):
+    r"""The weak-perspective camera that best explains 2D-3D correspondences.
+
+    Minimises, per sample,
+
+    .. math::
+        \sum_i w_i \,\| u_i - (s\,(R X_i)_{xy} + t) \|^2
+
+    over :math:`R \in SO(3)`, :math:`t \in \mathbb{R}^2`, :math:`s > 0`: a closed-form start
+    (the weighted affine camera fit projected onto scaled rotations, exact on noise-free data)
+    refined by Levenberg-Marquardt on :math:`SO(3) \times \mathbb{R}^2 \times \mathbb{R}_+` with
+    analytic Jacobians and per-sample damping and stopping. The backward is implicit: one
+    linear solve with the exact Hessian at the solution, so gradients reach ``points2d``,
+    ``points3d`` and ``weights``.
+
+    Args:
+        scale: ``"joint"`` solves translation and scale with the rotation; ``"std"`` fixes them
+            to the weighted mean and pooled standard deviation of ``points2d``, as the TTP paper
+            does (biased unless the template's projected spread matches).
+        backend: ``"native"`` (batched torch) or ``"theseus"`` (theseus-ai's Levenberg-Marquardt
+            with implicit backward, same objective and analytic Jacobians).
+        init: ``"closed_form"``, ``"identity"``, or ``"random"`` (the original code's random
+            rotation; pass ``generator`` for reproducibility).
+        max_iters: the most LM iterations.
+        tol: stop when the predicted relative decrease falls below it (default
+            ``eps^(2/3)`` of the dtype).
+        check_values: also check the inputs are finite and weights in [0, 1] (reads values).
+        generator: the random generator for ``init="random"``.
+
+    Example:
+        >>> from ttp.geometry import WeakPerspectiveCamera, random_rotation
+        >>> g = torch.Generator().manual_seed(0)
+        >>> X = torch.randn(2, 50, 3, generator=g, dtype=torch.float64)
+        >>> R = random_rotation(2, generator=g, dtype=torch.float64)
+        >>> cam = WeakPerspectiveCamera(R, torch.zeros(2, 2, dtype=torch.float64),
+        ...                             torch.full((2,), 0.5, dtype=torch.float64))
+        >>> sol = PoseSolver()(cam.project(X), X)
+        >>> torch.allclose(sol.rotation, R), sol.converged.tolist()
+        (True, [True, True])
+    """
+
+    def __init__(
+        self,
+        scale: str = "joint",
+        backend: str = "native",
+        init: str = "closed_form",
+        max_iters: int = 100,
+        tol: float | None = None,
+        check_values: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        check_choice(scale, "scale", SCALE_MODES)
+        check_choice(backend, "backend", BACKENDS)
+        check_choice(init, "init", INITS)
+        if not isinstance(max_iters, int) or max_iters < 1:
+            raise ValueError(f"max_iters: expected a positive int, got {max_iters!r}")
+        self.scale = scale
+        self.backend = backend
+        self.init = init
+        self.max_iters = max_iters
+        self.tol = tol
+        self.check_values = check_values
+        self.generator = generator
+
+    def forward(
+        self,
+        points2d: torch.Tensor,
+        points3d: torch.Tensor,
+        weights: torch.Tensor | None = None,
+    ) -> PoseSolution:
+        """Solve.
+
+        Args:
+            points2d: (B, N, 2) image points, NDC.
+            points3d: (N, 3) or (B, N, 3) object-frame points.
+            weights: (B, N) weights in [0, 1] (visibilities); None for all ones.
+
+        Returns:
+            The :class:`PoseSolution`.
+        """
+        data = prepare(points2d, points3d, None, weights, 0.0, check_values=self.check_values)
+        out = solve(
+            data,
+            scale_mode=self.scale,
+            init=self.init,
+            backend=self.backend,
+            max_iters=self.max_iters,
+            tol=self.tol,
+            generator=self.generator,
+        )
+        camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
+        projected = camera.project(data.template)
+        r = data.points2d - projected
+        cost = (data.visibility * (r * r).sum(-1)).sum(-1)
+        return PoseSolution(
+            out.rotation,
+            out.translation,
+            out.scale,
+            projected,
+            cost,
+            out.converged,
+            out.iterations,
+        )

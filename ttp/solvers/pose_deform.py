@@ -1,0 +1,187 @@
+r"""The pose-and-deformation layer of TTP: :class:`PoseDeformSolver`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ttp.geometry import WeakPerspectiveCamera
+from ttp.geometry.validation import check_choice
+
+from ._inputs import Correspondences, prepare
+from ._solve import BACKENDS, INITS, SCALE_MODES, ridge_coefficients, solve
+
+__all__ = ["PoseDeformOutput", "PoseDeformSolver"]
+
+METHODS = ("joint", "alternate")
+
+
+@dataclass(frozen=True)
+class PoseDeformOutput:
+    """The output of :class:`PoseDeformSolver` (the fields of DESIGN.md's public contract).
+
+    Attributes:
+        rotation: (B, 3, 3) object-to-camera rotations, in SO(3).
+        translation: (B, 2) translations, NDC.
+        scale: (B,) scales (positive).
+        coefficients: (B, K) deformation coefficients (K = 0 when rigid).
+        vertices: (B, N, 3) ``template + basis @ coefficients``, object frame.
+        projected: (B, N, 2) weak-perspective projection of ``vertices``.
+        cost: (B,) the value of the objective at the solution.
+        converged: (B,) bool: the solve met its tolerance and the problem was well posed.
+    """
+
+    rotation: torch.Tensor
+    translation: torch.Tensor
+    scale: torch.Tensor
+    coefficients: torch.Tensor
+    vertices: torch.Tensor
+    projected: torch.Tensor
+    cost: torch.Tensor
+    converged: torch.Tensor
+
+    @property
+    def camera(self) -> WeakPerspectiveCamera:
+        """The solved cameras as a :class:`~ttp.geometry.WeakPerspectiveCamera`."""
+        return WeakPerspectiveCamera(self.rotation, self.translation, self.scale)
+
+
+class PoseDeformSolver(nn.Module):
+    r"""The weak-perspective camera and deformation coefficients that best explain 2D points.
+
+    Per sample it minimises
+
+    .. math::
+        l(R, t, s, c) = \sum_i v_i \| u_i - (s\,(R(T_i + B_i c))_{xy} + t) \|^2
+        + \gamma \|c\|^2
+
+    over :math:`R \in SO(3)`, :math:`t`, :math:`s > 0` and :math:`c \in \mathbb{R}^K`, and is
+    differentiable with respect to ``points2d``, ``visibility``, ``template``, ``basis`` and a
+    tensor ``gamma``. Visibilities weight the squared residuals linearly, as the paper writes.
+
+    Methods:
+
+    - ``"joint"`` (default): a closed-form start (affine camera fit and ridge solve,
+      alternated three times) refined by damped Newton / Levenberg-Marquardt over all of
+      :math:`(R, t, s, c)` jointly, with the implicit backward of
+      ``ttp.solvers.implicit``. It reaches the joint minimum of :math:`l`.
+    - ``"alternate"``: the paper's scheme, ``n_iters`` rounds of a pose solve
+      (:class:`~ttp.solvers.PoseSolver` on the current shape) then the ridge solve, from
+      :math:`c = 0`; differentiated through the unrolled rounds (each pose solve implicitly).
+      It need not reach the joint minimum.
+
+    Args:
+        n_iters: rounds of the ``"alternate"`` method (the paper's 4); unused by ``"joint"``.
+        gamma: the ridge weight (a float, or a tensor to learn it).
+        method: ``"joint"`` or ``"alternate"``.
+        scale: ``"joint"`` (solve translation and scale) or ``"std"`` (fix them to the mean and
+            standard deviation of the points, as the paper does).
+        backend: the pose solver, ``"native"`` or ``"theseus"``.
+        init: the start of the pose solves, ``"closed_form"``, ``"identity"`` or ``"random"``.
+        max_iters: the most Newton/LM iterations per solve.
+        tol: stop when the Newton decrement falls below it relative to the cost (default
+            ``10 eps`` of the dtype).
+        check_values: also check the inputs are finite and visibilities in [0, 1].
+        generator: the random generator for ``init="random"``.
+
+    Example:
+        >>> from ttp.geometry import WeakPerspectiveCamera, random_rotation
+        >>> g = torch.Generator().manual_seed(0)
+        >>> T = torch.randn(100, 3, generator=g, dtype=torch.float64)
+        >>> basis = 0.3 * torch.randn(4, 100, 3, generator=g, dtype=torch.float64)
+        >>> c = torch.randn(8, 4, generator=g, dtype=torch.float64)
+        >>> R = random_rotation(8, generator=g, dtype=torch.float64)
+        >>> cam = WeakPerspectiveCamera(R, torch.zeros(8, 2, dtype=torch.float64),
+        ...                             torch.ones(8, dtype=torch.float64))
+        >>> u = cam.project(T + torch.einsum("knd,bk->bnd", basis, c))
+        >>> out = PoseDeformSolver(gamma=0.0)(u, T, basis)
+        >>> torch.allclose(out.coefficients, c), bool(out.converged.all())
+        (True, True)
+    """
+
+    def __init__(
+        self,
+        n_iters: int = 4,
+        gamma: float | torch.Tensor = 1e-2,
+        method: str = "joint",
+        scale: str = "joint",
+        backend: str = "native",
+        init: str = "closed_form",
+        max_iters: int = 100,
+        tol: float | None = None,
+        check_values: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        check_choice(method, "method", METHODS)
+        check_choice(scale, "scale", SCALE_MODES)
+        check_choice(backend, "backend", BACKENDS)
+        check_choice(init, "init", INITS)
+        for name, value in (("n_iters", n_iters), ("max_iters", max_iters)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected a positive int, got {value!r}")
+        self.n_iters = n_iters
+        self.gamma = gamma
+        self.method = method
+        self.scale = scale
+        self.backend = backend
+        self.init = init
+        self.max_iters = max_iters
+        self.tol = tol
+        self.check_values = check_values
+        self.generator = generator
+
+    def forward(
+        self,
+        points2d: torch.Tensor,
+        template: torch.Tensor,
+        basis: torch.Tensor | None = None,
+        visibility: torch.Tensor | None = None,
+    ) -> PoseDeformOutput:
+        """Solve.
+
+        Args:
+            points2d: (B, N, 2) image points, NDC.
+            template: (N, 3) or (B, N, 3) template vertices.
+            basis: (K, N, 3) or (B, K, N, 3) deformation basis, or None (rigid, K = 0).
+            visibility: (B, N) weights in [0, 1], or None for all ones.
+
+        Returns:
+            The :class:`PoseDeformOutput`.
+        """
+        data = prepare(
+            points2d, template, basis, visibility, self.gamma, check_values=self.check_values
+        )
+        options = {
+            "scale_mode": self.scale,
+            "init": self.init,
+            "backend": self.backend,
+            "max_iters": self.max_iters,
+            "tol": self.tol,
+            "generator": self.generator,
+        }
+        if self.method == "joint" or data.num_modes == 0:
+            out = solve(data, **options)
+            c, converged = out.coefficients, out.converged
+        else:
+            c = data.points2d.new_zeros(data.points2d.shape[0], data.num_modes)
+            for _ in range(self.n_iters):
+                shape = data.template + torch.einsum("bknd,bk->bnd", data.basis, c)
+                rigid = Correspondences(
+                    data.points2d, data.visibility, shape, data.basis[:, :0], data.gamma
+                )
+                out = solve(rigid, **options)
+                c = ridge_coefficients(data, out.rotation, out.translation, out.scale)
+            converged = out.converged
+        vertices = data.template + torch.einsum("bknd,bk->bnd", data.basis, c)
+        camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
+        projected = camera.project(vertices)
+        r = data.points2d - projected
+        cost = (data.visibility * (r * r).sum(-1)).sum(-1)
+        if data.num_modes:
+            cost = cost + data.gamma * (c * c).sum(-1)
+        return PoseDeformOutput(
+            out.rotation, out.translation, out.scale, c, vertices, projected, cost, converged
+        )
