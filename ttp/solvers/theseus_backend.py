@@ -1,0 +1,250 @@
+r"""The ``backend="theseus"`` pose solve: the same objective in theseus-ai.
+
+This is the one module of ``ttp`` that imports theseus. The objective is a
+:class:`theseus.TheseusLayer` over a :class:`theseus.SO3` rotation and :class:`theseus.Vector`
+translation, log-scale and coefficients, with one custom cost function whose Jacobians are the
+analytic ones of ``ttp.solvers._weak_perspective`` (Theseus' right perturbation
+:math:`R \exp(\hat\delta)`, so the rotation block is the left-perturbation block times
+:math:`R`), plus a ridge prior on the coefficients, solved by Theseus' Levenberg-Marquardt and
+differentiated with its ``backward_mode="implicit"``.
+
+Where it differs from the native backend, and why native is the default:
+
+- Theseus' implicit backward is one Gauss-Newton step at the solution: exact for zero-residual
+  problems, approximate otherwise (the residuals' second-order terms are dropped). The native
+  backward uses the exact Hessian.
+- Theseus stops a whole batch on the change of the (weighted) error; the native solver stops
+  each sample on its Newton decrement and polishes with an undamped step.
+- Residuals are weighted by :math:`\sqrt{v}`, whose derivative at :math:`v = 0` is infinite; a
+  square root with a finite derivative there keeps zero-visibility points from making NaN
+  gradients.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from . import _weak_perspective as wp
+from ._inputs import Correspondences
+
+
+class _SqrtFiniteGrad(torch.autograd.Function):
+    """``sqrt(x)`` for ``x >= 0`` whose derivative at 0 is finite (0.5 / sqrt(tiny))."""
+
+    @staticmethod
+    def forward(x):
+        return x.clamp(min=0).sqrt()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (root,) = ctx.saved_tensors
+        return grad * 0.5 / root.clamp(min=torch.finfo(root.dtype).tiny ** 0.5)
+
+
+def _cost_function_class():
+    import theseus as th
+
+    class WeakPerspectiveReprojection(th.CostFunction):
+        """``sqrt(v_i) (u_i - s (R (T_i + B_i c))_xy - t)``, stacked to (B, 2N)."""
+
+        def __init__(
+            self, rotation, translation, log_scale, coefficients, aux, weight, solved, name=None
+        ):
+            super().__init__(weight, name=name)
+            self.solved = frozenset(solved)
+            self.rotation = rotation
+            self.translation = translation
+            self.log_scale = log_scale
+            self.coefficients = coefficients
+            self.points2d, self.root_visibility, self.template, self.basis = aux
+            optim = [
+                n
+                for n, v in (
+                    ("rotation", rotation),
+                    ("translation", translation),
+                    ("log_scale", log_scale),
+                    ("coefficients", coefficients),
+                )
+                if v is not None and n in self.solved
+            ]
+            self.register_optim_vars(optim)
+            aux_names = ["points2d", "root_visibility", "template", "basis"]
+            for n in ("translation", "log_scale"):
+                if n not in self.solved:
+                    aux_names.append(n)
+            self.register_aux_vars(aux_names)
+            self._optim = optim
+
+        def _data_state(self):
+            b, n = self.points2d.shape[0], self.points2d.shape[1] // 2
+            k = self.basis.shape[1] // (3 * n)
+            data = Correspondences(
+                self.points2d.tensor.reshape(b, n, 2),
+                self.root_visibility.tensor**2,
+                self.template.tensor.reshape(b, n, 3),
+                self.basis.tensor.reshape(b, k, n, 3),
+                self.points2d.tensor.new_zeros(()),
+            )
+            c = (
+                self.coefficients.tensor
+                if self.coefficients is not None
+                else data.points2d.new_zeros(b, 0)
+            )
+            state = wp.State(
+                self.rotation.tensor,
+                self.translation.tensor,
+                self.log_scale.tensor[:, 0],
+                c,
+            )
+            return data, state
+
+        def error(self):
+            data, state = self._data_state()
+            _, projected = wp.project(state, wp.shape_points(state, data))
+            r = (data.points2d - projected) * self.root_visibility.tensor[..., None]
+            return r.reshape(r.shape[0], -1)
+
+        def jacobians(self):
+            data, state = self._data_state()
+            points = wp.shape_points(state, data)
+            rotated, projected = wp.project(state, points)
+            J = wp.jacobian(state, data, rotated)  # (B, N, 2, 6 + K), left perturbation
+            weight = self.root_visibility.tensor[..., None, None]
+            J = -weight * J
+            b = J.shape[0]
+            blocks = {
+                "rotation": J[..., :3] @ state.rotation[:, None],
+                "translation": J[..., 3:5],
+                "log_scale": J[..., 5:6],
+                "coefficients": J[..., 6:],
+            }
+            jacs = [blocks[n].reshape(b, -1, blocks[n].shape[-1]) for n in self._optim]
+            r = (data.points2d - projected) * self.root_visibility.tensor[..., None]
+            return jacs, r.reshape(b, -1)
+
+        def dim(self):
+            return self.points2d.shape[1]
+
+        def _copy_impl(self, new_name=None):
+            def cp(v):
+                return None if v is None else v.copy()
+
+            aux = (self.points2d, self.root_visibility, self.template, self.basis)
+            return WeakPerspectiveReprojection(
+                cp(self.rotation),
+                cp(self.translation),
+                cp(self.log_scale),
+                cp(self.coefficients),
+                tuple(v.copy() for v in aux),
+                self.weight.copy(),
+                self.solved,
+                name=new_name,
+            )
+
+    return WeakPerspectiveReprojection
+
+
+def theseus_solve(
+    data: Correspondences,
+    *,
+    free: torch.Tensor,
+    init: str,
+    scale_mode: str,
+    max_iters: int,
+    tol: float,
+    generator: torch.Generator | None,
+    fixed: tuple[torch.Tensor, torch.Tensor],
+):
+    """Solve with Theseus' LM from the same start as the native backend; returns ``Solved``."""
+    import theseus as th
+
+    from ._solve import Solved, initial_state, well_posed
+
+    b, n = data.points2d.shape[:2]
+    k = data.num_modes
+    dtype = data.points2d.dtype
+    with torch.no_grad():
+        detached = Correspondences(*(x.detach() for x in data))
+        start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
+
+    solve_similarity = bool(free[3])
+    solved = {"rotation", "coefficients"} | (
+        {"translation", "log_scale"} if solve_similarity else set()
+    )
+
+    rotation = th.SO3(tensor=start.rotation, name="rotation")
+    translation = th.Vector(tensor=start.translation, name="translation")
+    log_scale = th.Vector(tensor=start.log_scale[:, None], name="log_scale")
+    if not solve_similarity:
+        translation = th.Variable(fixed[0], name="translation_fixed")
+        log_scale = th.Variable(fixed[1][:, None], name="log_scale_fixed")
+    coefficients = th.Vector(tensor=start.coefficients, name="coefficients") if k else None
+    aux = (
+        th.Variable(data.points2d.reshape(b, 2 * n), name="points2d"),
+        th.Variable(_SqrtFiniteGrad.apply(data.visibility), name="root_visibility"),
+        th.Variable(data.template.reshape(b, 3 * n), name="template"),
+        th.Variable(data.basis.reshape(b, 3 * k * n), name="basis"),
+    )
+    one = th.ScaleCostWeight(torch.ones((), dtype=dtype, device=data.points2d.device))
+    cost = _cost_function_class()(
+        rotation, translation, log_scale, coefficients, aux, one, solved, name="reprojection"
+    )
+    objective = th.Objective(dtype=dtype)
+    objective.add(cost)
+    if k:
+        gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma.reshape(1, 1)
+        prior_weight = th.ScaleCostWeight(
+            th.Variable(_SqrtFiniteGrad.apply(gamma).expand(b, 1).contiguous(), name="ridge")
+        )
+        zero = th.Vector(tensor=torch.zeros_like(start.coefficients), name="zero")
+        objective.add(th.Difference(coefficients, zero, prior_weight, name="ridge_prior"))
+    optimizer = th.LevenbergMarquardt(
+        objective,
+        max_iterations=max_iters,
+        abs_err_tolerance=0.0,
+        rel_err_tolerance=tol,
+        step_size=1.0,
+    )
+    layer = th.TheseusLayer(optimizer)
+    layer.to(device=data.points2d.device, dtype=dtype)
+    inputs = {
+        "rotation": start.rotation,
+        "translation" if solve_similarity else "translation_fixed": (
+            start.translation if solve_similarity else fixed[0]
+        ),
+        "log_scale" if solve_similarity else "log_scale_fixed": (
+            start.log_scale[:, None] if solve_similarity else fixed[1][:, None]
+        ),
+    }
+    if k:
+        inputs["coefficients"] = start.coefficients
+    solution, info = layer.forward(
+        inputs,
+        optimizer_kwargs={
+            "backward_mode": "implicit",
+            "damping": 1e-3,
+            "adaptive_damping": True,
+            "track_best_solution": False,
+        },
+    )
+    R = solution["rotation"]
+    if solve_similarity:
+        t, log_s = solution["translation"], solution["log_scale"][:, 0]
+    else:
+        t, log_s = fixed[0], fixed[1]
+    c = solution["coefficients"] if k else data.points2d.new_zeros(b, 0)
+    status = torch.as_tensor(
+        [s == th.NonlinearOptimizerStatus.CONVERGED for s in info.status],
+        device=data.points2d.device,
+    )
+    with torch.no_grad():
+        final = wp.State(R.detach(), t.detach(), log_s.detach(), c.detach())
+        lin = wp.linearise(final, detached)
+        converged = status & well_posed(detached, wp.restrict(lin.hessian, free))
+        converged = converged & torch.isfinite(lin.cost)
+    iterations = info.converged_iter.to(device=data.points2d.device)
+    return Solved(R, t, log_s.exp(), c, converged, iterations)
