@@ -10,13 +10,15 @@ from ttp.geometry.validation import ShapeError, check_tensor, format_shape
 
 
 class Correspondences(NamedTuple):
-    """Validated solver inputs, broadcast to the batch.
+    """Validated solver inputs. Template and basis stay shared when they are shared: the
+    math broadcasts them (see ``deform`` and ``rotate_basis``) instead of copying them per
+    sample.
 
     Attributes:
         points2d: (B, N, 2) image points.
         visibility: (B, N) weights in [0, 1].
-        template: (B, N, 3) template (possibly an expanded view).
-        basis: (B, K, N, 3) deformation basis (possibly an expanded view); K may be 0.
+        template: (N, 3) or (B, N, 3) template.
+        basis: (K, N, 3) or (B, K, N, 3) deformation basis; K may be 0.
         gamma: () or (B,) ridge weight.
     """
 
@@ -28,7 +30,21 @@ class Correspondences(NamedTuple):
 
     @property
     def num_modes(self) -> int:
-        return self.basis.shape[1]
+        return self.basis.shape[-3]
+
+    def deform(self, coefficients: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) ``T + B c`` for coefficients (B, K)."""
+        batch = self.points2d.shape[0]
+        template = self.template.expand(batch, *self.template.shape[-2:])
+        if self.num_modes == 0:
+            return template
+        equation = "knd,bk->bnd" if self.basis.ndim == 3 else "bknd,bk->bnd"
+        return template + torch.einsum(equation, self.basis, coefficients)
+
+    def rotate_basis(self, rotation: torch.Tensor) -> torch.Tensor:
+        """(B, K, N, 3) the basis vectors in the camera frame, ``R B_ik``."""
+        equation = "knd,bed->bkne" if self.basis.ndim == 3 else "bknd,bed->bkne"
+        return torch.einsum(equation, self.basis, rotation)
 
 
 def _check_unbatched_or_batched(
@@ -99,13 +115,7 @@ def prepare(
     if not isinstance(gamma, torch.Tensor) and not gamma >= 0:
         raise ValueError(f"gamma: expected a non-negative ridge weight, got {gamma!r}")
 
-    template_b = template.expand(batch, n, 3) if template.ndim == 2 else template
-    if basis is None:
-        basis_b = points2d.new_zeros(batch, 0, n, 3)
-    elif basis.ndim == 3:
-        basis_b = basis.expand(batch, *basis.shape)
-    else:
-        basis_b = basis
-    visibility_b = points2d.new_ones(batch, n) if visibility is None else visibility
+    basis = points2d.new_zeros(0, n, 3) if basis is None else basis
+    visibility = points2d.new_ones(batch, n) if visibility is None else visibility
     gamma_t = gamma if isinstance(gamma, torch.Tensor) else points2d.new_tensor(float(gamma))
-    return Correspondences(points2d, visibility_b, template_b, basis_b, gamma_t)
+    return Correspondences(points2d, visibility, template, basis, gamma_t)

@@ -77,7 +77,7 @@ def ridge_coefficients(
     if k == 0:
         return data.points2d.new_zeros(data.points2d.shape[0], 0)
     Rt = rotation.transpose(-1, -2)
-    M = scale[:, None, None, None] * (data.basis @ Rt.unsqueeze(1))[..., :2]  # (B, K, N, 2)
+    M = scale[:, None, None, None] * data.rotate_basis(rotation)[..., :2]  # (B, K, N, 2)
     M = M.permute(0, 2, 3, 1)  # (B, N, 2, K)
     r0 = data.points2d - translation[:, None] - scale[:, None, None] * (data.template @ Rt)[..., :2]
     vM = data.visibility[..., None, None] * M

@@ -46,9 +46,7 @@ def select(mask: torch.Tensor, a: State, b: State) -> State:
 
 def shape_points(state: State, data: Correspondences) -> torch.Tensor:
     """(B, N, 3) object-frame points ``T + B c``."""
-    if data.num_modes == 0:
-        return data.template
-    return data.template + torch.einsum("bknd,bk->bnd", data.basis, state.coefficients)
+    return data.deform(state.coefficients)
 
 
 def project(state: State, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -79,11 +77,6 @@ class Linearisation(NamedTuple):
     jacobian: torch.Tensor  # (B, N, 2, D) of the projections
 
 
-def _rotated_basis(state: State, data: Correspondences) -> torch.Tensor:
-    """(B, K, N, 3) basis vectors in the camera frame, R B_ik."""
-    return data.basis @ state.rotation.transpose(-1, -2).unsqueeze(1)
-
-
 def jacobian(state: State, data: Correspondences, rotated: torch.Tensor) -> torch.Tensor:
     """(B, N, 2, D) Jacobian of the projections in the local coordinates."""
     s = state.log_scale.exp()[:, None, None]
@@ -95,7 +88,7 @@ def jacobian(state: State, data: Correspondences, rotated: torch.Tensor) -> torc
     pose = torch.stack((row_u, row_v), dim=-2)  # (B, N, 2, 6)
     if data.num_modes == 0:
         return pose
-    modes = s[..., None] * _rotated_basis(state, data)[..., :2].permute(0, 2, 3, 1)
+    modes = s[..., None] * data.rotate_basis(state.rotation)[..., :2].permute(0, 2, 3, 1)
     return torch.cat((pose, modes), dim=-1)
 
 
@@ -139,7 +132,7 @@ def exact_hessian(state: State, data: Correspondences, lin: Linearisation) -> to
     if data.num_modes:
         H[:, 5, 6:] -= data_grad[:, 6:]
         H[:, 6:, 5] -= data_grad[:, 6:]
-        W = _rotated_basis(state, data)  # (B, K, N, 3)
+        W = data.rotate_basis(state.rotation)  # (B, K, N, 3)
         cross = torch.linalg.cross(W, rho[:, None].expand_as(W), dim=-1).sum(2)  # (B, K, 3)
         H[:, :3, 6:] -= cross.transpose(-1, -2)
         H[:, 6:, :3] -= cross
@@ -168,6 +161,8 @@ def retract(state: State, delta: torch.Tensor, free: torch.Tensor) -> State:
 
 def restrict(matrix: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
     """The free rows (and columns, for (B, D, D)) of a (B, D) or (B, D, D) tensor."""
+    if free.all():
+        return matrix
     if matrix.ndim == 2:
         return matrix[:, free]
     return matrix[:, free][:, :, free]

@@ -136,7 +136,8 @@ class PoseSolver(nn.Module):
             generator=self.generator,
         )
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
-        projected = camera.project(data.template)
+        points = data.deform(out.coefficients)
+        projected = camera.project(points)
         r = data.points2d - projected
         cost = (data.visibility * (r * r).sum(-1)).sum(-1)
         return PoseSolution(

@@ -168,14 +168,17 @@ class PoseDeformSolver(nn.Module):
         else:
             c = data.points2d.new_zeros(data.points2d.shape[0], data.num_modes)
             for _ in range(self.n_iters):
-                shape = data.template + torch.einsum("bknd,bk->bnd", data.basis, c)
                 rigid = Correspondences(
-                    data.points2d, data.visibility, shape, data.basis[:, :0], data.gamma
+                    data.points2d,
+                    data.visibility,
+                    data.deform(c),
+                    data.basis[..., :0, :, :],
+                    data.gamma,
                 )
                 out = solve(rigid, **options)
                 c = ridge_coefficients(data, out.rotation, out.translation, out.scale)
             converged = out.converged
-        vertices = data.template + torch.einsum("bknd,bk->bnd", data.basis, c)
+        vertices = data.deform(c)
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
         projected = camera.project(vertices)
         r = data.points2d - projected

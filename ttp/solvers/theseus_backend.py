@@ -186,8 +186,8 @@ def theseus_solve(
     aux = (
         th.Variable(data.points2d.reshape(b, 2 * n), name="points2d"),
         th.Variable(_SqrtFiniteGrad.apply(data.visibility), name="root_visibility"),
-        th.Variable(data.template.reshape(b, 3 * n), name="template"),
-        th.Variable(data.basis.reshape(b, 3 * k * n), name="basis"),
+        th.Variable(data.template.expand(b, n, 3).reshape(b, 3 * n), name="template"),
+        th.Variable(data.basis.expand(b, k, n, 3).reshape(b, 3 * k * n), name="basis"),
     )
     one = th.ScaleCostWeight(torch.ones((), dtype=dtype, device=data.points2d.device))
     cost = _cost_function_class()(
