@@ -183,39 +183,43 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
         True
     """
     check_tensor(rotation, "rotation", (..., 3, 3))
-    R = rotation
-    v = _vee(R)
-    c = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation.reshape(*rotation.shape[:-2], 9).unbind(
+        -1
+    )
+    v = 0.5 * torch.stack((r21 - r12, r02 - r20, r10 - r01), dim=-1)
+    c = 0.5 * (r00 + r11 + r22 - 1.0)
     s2 = (v * v).sum(-1)
 
     near_pi = c < 0
-    small = (s2 < ATAN_OVER.threshold(R.dtype) * c * c) & ~near_pi
+    small = (s2 < ATAN_OVER.threshold(rotation.dtype) * c * c) & ~near_pi
     general = ~(near_pi | small)
 
-    # theta away from 0 and pi/2 < theta: v / |v| is well defined.
+    # c >= 0: w = atan2(|v|, c) / |v| * v, written as atan(tau) / (tau c) * v (tau = |v| / c)
+    # near theta = 0; safe inputs are substituted where each form is not taken.
     n = torch.sqrt(torch.where(general, s2, torch.ones_like(s2)))
-    w_general = (torch.atan2(n, c) / n).unsqueeze(-1) * v
-    # theta near 0 (c > 0 there): atan2(n, c) / n = atan(tau) / (tau c), tau = n / c.
     c_small = torch.where(small, c, torch.ones_like(c))
-    w_small = (ATAN_OVER.series(s2 / (c_small * c_small)) / c_small).unsqueeze(-1) * v
-    # theta > pi/2: substitute a rotation by pi about x where this branch is not taken.
-    eye = torch.eye(3, dtype=R.dtype, device=R.device)
-    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=R.dtype, device=R.device))
-    mask = near_pi[..., None, None]
-    S = torch.where(mask, 0.5 * (R + R.transpose(-1, -2)), flip)
-    c_pi = torch.where(near_pi, c, -torch.ones_like(c))
-    v_pi = torch.where(near_pi[..., None], v, torch.zeros_like(v))
-    M = S - c_pi[..., None, None] * eye
-    k = M.diagonal(dim1=-2, dim2=-1).argmax(-1)
-    column = torch.gather(M, -1, k[..., None, None].expand(*k.shape, 3, 1)).squeeze(-1)
-    axis = column / torch.linalg.vector_norm(column, dim=-1, keepdim=True)
-    sin_theta = (axis * v_pi).sum(-1, keepdim=True)
-    sign = torch.where(sin_theta < 0, -torch.ones_like(sin_theta), torch.ones_like(sin_theta))
-    axis = axis * sign
-    w_pi = torch.atan2(sin_theta * sign, c_pi.unsqueeze(-1)) * axis
+    factor = torch.where(
+        small, ATAN_OVER.series(s2 / (c_small * c_small)) / c_small, torch.atan2(n, c) / n
+    )
+    w = factor.unsqueeze(-1) * v
 
-    out = torch.where(small[..., None], w_small, w_general)
-    return torch.where(near_pi[..., None], w_pi, out)
+    # theta > pi/2: the axis is the column of (R + R^T)/2 - cI with the largest diagonal entry
+    # (ties to the first, as argmax), signed like v.
+    s01, s02, s12 = 0.5 * (r01 + r10), 0.5 * (r02 + r20), 0.5 * (r12 + r21)
+    d0, d1, d2 = r00 - c, r11 - c, r22 - c
+    pick0 = ((d0 >= d1) & (d0 >= d2))[..., None]
+    pick1 = (d1 >= d2)[..., None]
+    column = torch.where(
+        pick0,
+        torch.stack((d0, s01, s02), -1),
+        torch.where(pick1, torch.stack((s01, d1, s12), -1), torch.stack((s02, s12, d2), -1)),
+    )
+    column = torch.where(near_pi[..., None], column, torch.ones_like(column))
+    axis = column * torch.rsqrt((column * column).sum(-1, keepdim=True))
+    sin_theta = (axis * v).sum(-1)
+    sign = torch.where(sin_theta < 0, -torch.ones_like(sin_theta), torch.ones_like(sin_theta))
+    w_pi = (torch.atan2(sin_theta * sign, c) * sign).unsqueeze(-1) * axis
+    return torch.where(near_pi[..., None], w_pi, w)
 
 
 def so3_left_jacobian(axis_angle: torch.Tensor) -> torch.Tensor:
