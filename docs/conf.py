@@ -21,6 +21,8 @@ ROOT = DOCS.parent
 # Import the working tree's ttp even where it is not installed.
 sys.path.insert(0, str(ROOT))
 
+import torch  # noqa: E402
+
 import ttp  # noqa: E402
 
 project = "ttp"
@@ -64,6 +66,13 @@ autodoc_typehints_description_target = "documented_params"
 autodoc_typehints_format = "short"
 autodoc_preserve_defaults = True
 autoclass_content = "class"
+# Classes built on torch (the solvers are nn.Module subclasses) document their own members only:
+# ``forward``, properties such as ``camera``, dataclass fields. The class template asks for
+# ``:members:`` without ``:inherited-members:``; _skip_torch_inherited below drops whatever a class
+# inherits unchanged from torch even where a page asks for inherited members; and a method
+# without a docstring of its own shows none rather than torch's (nn.Module.forward's and the
+# other torch docstrings use references that do not resolve against the local inventories).
+autodoc_inherit_docstrings = False
 
 # -- napoleon (Google style) -------------------------------------------------------------------
 napoleon_google_docstring = True
@@ -76,7 +85,9 @@ napoleon_preprocess_types = True
 # The docstring examples (plain ``>>>`` blocks) are run by pytest --doctest-modules already, with
 # the option flags of pyproject.toml; running them twice with other flags would only disagree.
 doctest_test_doctest_blocks = ""
-doctest_global_setup = "import torch"
+# One intra-op thread: the examples use tiny tensors, where threads only add overhead, and on a
+# busy machine (a parallel test run) an oversubscribed thread pool makes a 20 ms solve take 1 s.
+doctest_global_setup = "import torch\ntorch.set_num_threads(1)"
 
 # -- intersphinx, offline ----------------------------------------------------------------------
 # The inventories are small local files written by _inventories/make_inventories.py; the links
@@ -112,6 +123,25 @@ def _skip_namedtuple_fields(app, what, name, obj, skip, options):
     return None
 
 
+def _skip_torch_inherited(app, what, name, obj, skip, options):
+    """Skip a class member that is inherited unchanged from ``torch.nn.Module`` (or
+    ``torch.autograd.Function``), so a solver's page lists ``forward`` but none of ``to``,
+    ``register_forward_hook``, ``train``, ... and none of their docstrings.
+
+    An override (``forward``) is a different object from the base's and is kept.
+    """
+    if what != "class":
+        return None
+    for base in (torch.nn.Module, torch.autograd.Function):
+        for klass in base.__mro__[:-1]:  # not object
+            if name not in vars(klass):
+                continue
+            # vars() holds a staticmethod or classmethod wrapper; getattr() what autodoc sees.
+            if obj is vars(klass)[name] or obj is getattr(base, name, None):
+                return True
+    return None
+
+
 # ``(*batch_shape, 3, 3)``: in shape notation a star right after the opening parenthesis starts
 # no emphasis, but reST reads it as one ("Inline emphasis start-string without end-string").
 _SHAPE_STAR = re.compile(r"(?<=\()\*(?=[A-Za-z_]\w*,)")
@@ -130,4 +160,5 @@ def _escape_shape_stars(app, what, name, obj, options, lines):
 
 def setup(app):
     app.connect("autodoc-skip-member", _skip_namedtuple_fields)
+    app.connect("autodoc-skip-member", _skip_torch_inherited)
     app.connect("autodoc-process-docstring", _escape_shape_stars)

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 import ttp.geometry
+import ttp.solvers
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -43,6 +44,7 @@ def html(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_html_build_has_no_warnings(html: Path) -> None:
     assert (html / "index.html").is_file()
     assert (html / "conventions.html").is_file()
+    assert (html / "solvers.html").is_file()
 
 
 def test_narrative_examples_run(tmp_path: Path) -> None:
@@ -57,6 +59,21 @@ def test_geometry_page_lists_every_public_name(html: Path) -> None:
     assert not missing, f"not on the ttp.geometry API page: {missing}"
     for name in ttp.geometry.__all__:
         assert (html / "api" / "generated" / f"ttp.geometry.{name}.html").is_file(), name
+
+
+def test_solvers_page_lists_every_public_name(html: Path) -> None:
+    page = (html / "api" / "generated" / "ttp.solvers.html").read_text(encoding="utf-8")
+    missing = [name for name in ttp.solvers.__all__ if f'href="ttp.solvers.{name}.html' not in page]
+    assert not missing, f"not on the ttp.solvers API page: {missing}"
+
+
+@pytest.mark.parametrize("name", ["PoseSolver", "PoseDeformSolver", "RidgeDeformSolver"])
+def test_module_pages_show_own_members_only(html: Path, name: str) -> None:
+    """An nn.Module subclass documents ``forward``, none of what it inherits from torch."""
+    page = (html / "api" / "generated" / f"ttp.solvers.{name}.html").read_text(encoding="utf-8")
+    assert f'id="ttp.solvers.{name}.forward"' in page
+    for inherited in ("to", "train", "register_forward_hook", "state_dict", "zero_grad"):
+        assert f'id="ttp.solvers.{name}.{inherited}"' not in page, inherited
 
 
 @pytest.mark.parametrize("package", ttp.SUBPACKAGES)

@@ -84,6 +84,9 @@ TORCH = [
     ("torch.Tensor.detach", "py:method", "generated/torch.Tensor.detach.html#$"),
     ("torch.Tensor.to", "py:method", "generated/torch.Tensor.to.html#$"),
     ("torch.autograd.Function", "py:class", "autograd.html#$"),
+    # Defined in torch.autograd.function (the name autodoc finds in a subclass's bases) and
+    # re-exported from torch.autograd; both spellings point at the same anchor.
+    ("torch.autograd.function.Function", "py:class", "autograd.html#torch.autograd.Function"),
     # The functions live in the module torch.autograd.gradcheck and are re-exported from
     # torch.autograd; both spellings point at the same page.
     (
@@ -105,6 +108,14 @@ TORCH = [
     ("torch.finfo", "py:class", "type_info.html#torch.torch.finfo"),
     ("torch.get_default_dtype", "py:function", "generated/$.html#$"),
     ("torch.nn.Module", "py:class", "generated/$.html#$"),
+    ("torch.nn.Module.forward", "py:method", "generated/torch.nn.Module.html#$"),
+    # nn.Module is defined in torch.nn.modules.module, the name autodoc's "Bases:" line (and an
+    # evaluated annotation) uses; it points at the torch.nn.Module page.
+    (
+        "torch.nn.modules.module.Module",
+        "py:class",
+        "generated/torch.nn.Module.html#torch.nn.Module",
+    ),
     ("torch.nn.functional.grid_sample", "py:function", "generated/$.html#$"),
     ("torch.sparse_coo_tensor", "py:function", "generated/$.html#$"),
 ]

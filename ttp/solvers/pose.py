@@ -68,8 +68,9 @@ class PoseSolver(nn.Module):
         init: ``"closed_form"``, ``"identity"``, or ``"random"`` (the original code's random
             rotation; pass ``generator`` for reproducibility).
         max_iters: the most LM iterations.
-        tol: stop when the predicted relative decrease falls below it (default
-            ``eps^(2/3)`` of the dtype).
+        tol: stop when the Newton decrement (the predicted decrease) falls below it relative
+            to the cost (default ``10 eps`` of the dtype); Theseus' relative error tolerance
+            with ``backend="theseus"``.
         check_values: also check the inputs are finite and weights in [0, 1] (reads values).
         generator: the random generator for ``init="random"``.
 

@@ -82,7 +82,8 @@ class PoseDeformSolver(nn.Module):
         init: the start of the pose solves, ``"closed_form"``, ``"identity"`` or ``"random"``.
         max_iters: the most Newton/LM iterations per solve.
         tol: stop when the Newton decrement falls below it relative to the cost (default
-            ``10 eps`` of the dtype).
+            ``10 eps`` of the dtype); Theseus' relative error tolerance with
+            ``backend="theseus"``.
         check_values: also check the inputs are finite and visibilities in [0, 1].
         generator: the random generator for ``init="random"``.
 
