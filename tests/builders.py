@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import torch
 
 from ttp.geometry import random_rotation, so3_exp
+
+
+def shared_data_dir() -> Path:
+    """../shared/data beside the repository, or TTP_SHARED_DATA."""
+    root = Path(__file__).resolve().parents[1]
+    return Path(os.environ.get("TTP_SHARED_DATA", root.parent / "shared" / "data"))
+
 
 #: angles where SO(3) maps are singular or switch branch (the threshold ones are added per dtype)
 HARD_ANGLES = (0.0, 1e-8, 1e-4, 0.5, math.pi / 2, math.pi - 1e-6, math.pi)

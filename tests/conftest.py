@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from builders import shared_data_dir
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -47,10 +48,6 @@ def device() -> torch.device:
 @pytest.fixture
 def generator() -> torch.Generator:
     return torch.Generator().manual_seed(0)
-
-
-def shared_data_dir() -> Path:
-    return Path(os.environ.get("TTP_SHARED_DATA", ROOT.parent / "shared" / "data"))
 
 
 @pytest.fixture

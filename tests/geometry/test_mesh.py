@@ -53,7 +53,7 @@ CUB_PART_NAMES = [
 
 @pytest.fixture(scope="module")
 def bird_trimesh() -> trimesh.Trimesh:
-    from conftest import shared_data_dir
+    from builders import shared_data_dir
 
     path = shared_data_dir() / "templates" / "bird.obj"
     if not path.is_file():

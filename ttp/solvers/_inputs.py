@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -112,8 +113,11 @@ def prepare(
             raise ValueError("visibility: expected values in [0, 1]")
         if isinstance(gamma, torch.Tensor) and bool((gamma < 0).any()):
             raise ValueError("gamma: expected a non-negative ridge weight")
-    if not isinstance(gamma, torch.Tensor) and not gamma >= 0:
-        raise ValueError(f"gamma: expected a non-negative ridge weight, got {gamma!r}")
+    if not isinstance(gamma, torch.Tensor):
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)):
+            raise TypeError(f"gamma: expected a float or a tensor, got {type(gamma).__name__}")
+        if not math.isfinite(gamma) or gamma < 0:
+            raise ValueError(f"gamma: expected a finite non-negative ridge weight, got {gamma!r}")
 
     basis = points2d.new_zeros(0, n, 3) if basis is None else basis
     visibility = points2d.new_ones(batch, n) if visibility is None else visibility

@@ -32,7 +32,8 @@ def fixed_similarity(data: Correspondences) -> tuple[torch.Tensor, torch.Tensor]
     pooled standard deviation of its coordinates (``torch.std`` of u, weighted), as log-scale.
     Differentiable in u and v."""
     v = data.visibility
-    total = v.sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
+    total = v.sum(-1)
+    total = torch.where(total > 0, total, torch.ones_like(total))  # no points: mean 0, finite
     mean = (v[..., None] * data.points2d).sum(1) / total[:, None]
     centred = data.points2d - mean[:, None]
     var = (v * (centred * centred).sum(-1)).sum(-1) / (2 * total)
@@ -49,16 +50,22 @@ def free_mask(num_modes: int, scale_mode: str, device: torch.device) -> torch.Te
 
 def well_posed(data: Correspondences, hessian: torch.Tensor) -> torch.Tensor:
     """(B,) whether the solve is determined: at least 4 effective points (Kish's
-    ``(sum v)^2 / sum v^2``) and a Gauss-Newton model whose correlation form (unit diagonal) has
-    its smallest eigenvalue above ``sqrt(eps)`` (collinear or coincident points, or a mode that
-    the visible points cannot see, make it singular)."""
+    ``(sum v)^2 / sum v^2``), image points that are not all one point (else the minimum is at
+    scale 0 and the rotation is arbitrary), and a Gauss-Newton model whose correlation form
+    (unit diagonal) has its smallest eigenvalue above ``sqrt(eps)`` (collinear or coincident 3D
+    points, or a mode that the visible points cannot see, make it singular)."""
     v = data.visibility
     eps = torch.finfo(v.dtype).eps
     effective = v.sum(-1) ** 2 / (v * v).sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
+    total = v.sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
+    mean = (v[..., None] * data.points2d).sum(1) / total[:, None]
+    spread = (v * ((data.points2d - mean[:, None]) ** 2).sum(-1)).sum(-1) / total
+    magnitude = (v * (data.points2d**2).sum(-1)).sum(-1) / total
+    spread_ok = spread > 1e3 * eps * magnitude + torch.finfo(v.dtype).tiny
     d = hessian.diagonal(dim1=-2, dim2=-1).clamp(min=torch.finfo(v.dtype).tiny).rsqrt()
     correlation = d[:, :, None] * hessian * d[:, None, :]
     smallest = torch.linalg.eigvalsh(correlation)[:, 0]
-    return (effective >= 4 - 1e-6) & (smallest > eps**0.5)
+    return (effective >= 4 - 1e-6) & spread_ok & (smallest > eps**0.5)
 
 
 def ridge_coefficients(

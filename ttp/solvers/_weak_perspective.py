@@ -207,7 +207,9 @@ def levenberg_marquardt(
     dtype, device = data.points2d.dtype, data.points2d.device
     eps = torch.finfo(dtype).eps
     spread = (data.visibility * (data.points2d**2).sum(-1)).sum(-1)
-    exact_fit = (eps * 10) ** 2 * (spread + 1e-30)
+    # The cost of an exact fit is not zero but rounding: residuals carry an absolute error of a
+    # few eps times the points' size.
+    exact_fit = (eps * 100) ** 2 * (spread + 1e-30)
     lin = linearise(state, data)
     mu = torch.full((batch,), 1e-4, dtype=dtype, device=device)
     done = torch.zeros(batch, dtype=torch.bool, device=device)
@@ -242,7 +244,10 @@ def levenberg_marquardt(
         trial = retract(state, delta, free)
         trial_lin = linearise(trial, data)
         ok = (info == 0) & torch.isfinite(trial_lin.cost) & torch.isfinite(delta).all(-1)
-        within_rounding = trial_lin.cost - lin.cost <= 64 * eps * lin.cost + exact_fit
+        # Rounding of the cost: each residual carries an absolute error of a few eps times the
+        # points' size, so the cost is uncertain by about eps * sqrt(cost * spread).
+        rounding = 64 * eps * lin.cost + 16 * eps * (lin.cost * spread).sqrt() + exact_fit
+        within_rounding = trial_lin.cost - lin.cost <= rounding
         lower_gradient = restrict(trial_lin.gradient, free).norm(dim=-1) < b.norm(dim=-1)
         better = (trial_lin.cost <= lin.cost) | (within_rounding & (lower_gradient | small))
         accept = ok & better & ~done

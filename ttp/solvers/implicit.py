@@ -91,7 +91,16 @@ class ImplicitSolution(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_rotation, grad_translation, grad_log_scale, grad_coefficients):
-        """Solve ``H lambda = dL/dtheta`` at the solution and return ``-lambda^T dg/dphi``."""
+        """Solve ``H lambda = dL/dtheta`` at the solution and return ``-lambda^T dg/dphi``.
+
+        First order only: a double backward would need the derivative of lambda, so
+        ``create_graph=True`` is refused rather than silently treating it as constant.
+        """
+        if torch.is_grad_enabled():
+            raise RuntimeError(
+                "ttp.solvers: the implicit backward is first order only; double backward "
+                "(create_graph=True) through a solve is not differentiable"
+            )
         (u, v, T, Bs, gamma, t_in, ls_in, R, t, ls, c) = ctx.saved_tensors
         free = torch.tensor(ctx.free, dtype=torch.bool, device=u.device)
         needs = ctx.needs_input_grad[1:8]

@@ -77,4 +77,9 @@ class RidgeDeformSolver(nn.Module):
                 f"camera: expected {points2d.shape[0]} cameras like points2d, "
                 f"got {camera.batch_size}"
             )
+        if camera.rotation.dtype != points2d.dtype or camera.rotation.device != points2d.device:
+            raise TypeError(
+                f"camera: expected dtype {points2d.dtype} on {points2d.device} like points2d, "
+                f"got {camera.rotation.dtype} on {camera.rotation.device}"
+            )
         return ridge_coefficients(data, camera.rotation, camera.translation, camera.scale)

@@ -148,6 +148,21 @@ def _cost_function_class():
     return WeakPerspectiveReprojection
 
 
+def _levenberg_marquardt_class():
+    import theseus as th
+
+    class LevenbergMarquardt(th.LevenbergMarquardt):
+        """Theseus' LM, except that a sample whose step was just rejected (its error exactly
+        unchanged) is not declared converged: Theseus' relative-change test would stop it
+        there, away from the minimum, on large-residual problems."""
+
+        def _check_convergence(self, err, last_err):
+            moved = (err != last_err) | (err.abs() < self.params.abs_err_tolerance)
+            return super()._check_convergence(err, last_err) & moved
+
+    return LevenbergMarquardt
+
+
 def theseus_solve(
     data: Correspondences,
     *,
@@ -202,10 +217,14 @@ def theseus_solve(
         )
         zero = th.Vector(tensor=torch.zeros_like(start.coefficients), name="zero")
         objective.add(th.Difference(coefficients, zero, prior_weight, name="ridge_prior"))
-    optimizer = th.LevenbergMarquardt(
+    eps = torch.finfo(dtype).eps
+    spread = (detached.visibility * (detached.points2d**2).sum(-1)).sum(-1)
+    # Theseus' relative test is 0/0 on an exact start; an absolute floor at rounding level.
+    exact_fit = float(((100 * eps) ** 2 * spread.mean()).clamp(min=torch.finfo(dtype).tiny))
+    optimizer = _levenberg_marquardt_class()(
         objective,
         max_iterations=max_iters,
-        abs_err_tolerance=0.0,
+        abs_err_tolerance=exact_fit,
         rel_err_tolerance=tol,
         step_size=1.0,
     )
@@ -228,6 +247,11 @@ def theseus_solve(
             "backward_mode": "implicit",
             "damping": 1e-3,
             "adaptive_damping": True,
+            # Accept any step that lowers the error (the default, a gain ratio above 0.1,
+            # rejects the useful steps of large-residual problems and then reports
+            # convergence when the error stops changing), damping scaled like the native one.
+            "damping_accept": 1e-4,
+            "ellipsoidal_damping": True,
             "track_best_solution": False,
         },
     )
@@ -237,14 +261,22 @@ def theseus_solve(
     else:
         t, log_s = fixed[0], fixed[1]
     c = solution["coefficients"] if k else data.points2d.new_zeros(b, 0)
-    status = torch.as_tensor(
-        [s == th.NonlinearOptimizerStatus.CONVERGED for s in info.status],
-        device=data.points2d.device,
-    )
     with torch.no_grad():
+        # Theseus reports CONVERGED when the error stops changing, which also happens after a
+        # run of rejected steps away from a minimum: require stationarity too (a Newton
+        # decrement below sqrt(eps) of the cost, on the Gauss-Newton model).
         final = wp.State(R.detach(), t.detach(), log_s.detach(), c.detach())
         lin = wp.linearise(final, detached)
-        converged = status & well_posed(detached, wp.restrict(lin.hessian, free))
+        A = wp.restrict(lin.hessian, free)
+        g = wp.restrict(lin.gradient, free)
+        diag = A.diagonal(dim1=-2, dim2=-1)
+        floor = eps * diag.amax(-1, keepdim=True) + torch.finfo(dtype).tiny ** 0.5
+        L, info_chol = torch.linalg.cholesky_ex(A + torch.diag_embed(floor.expand_as(diag)))
+        decrement = (torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1) * g).sum(-1)
+        stationary = (info_chol == 0) & (
+            decrement <= eps**0.5 * lin.cost + (100 * eps) ** 2 * spread
+        )
+        converged = stationary & well_posed(detached, A)
         converged = converged & torch.isfinite(lin.cost)
     iterations = info.converged_iter.to(device=data.points2d.device)
     return Solved(R, t, log_s.exp(), c, converged, iterations)
