@@ -3,11 +3,13 @@ Levenberg-Marquardt (native or Theseus), check well-posedness, attach the implic
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 
 from ttp.geometry import random_rotation
+from ttp.geometry.validation import check_choice
 
 from . import _weak_perspective as wp
 from ._inputs import Correspondences
@@ -16,6 +18,27 @@ from .implicit import ImplicitSolution
 SCALE_MODES = ("joint", "std")
 BACKENDS = ("native", "theseus")
 INITS = ("closed_form", "random", "identity")
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """The options every solver shares, checked once (see :class:`~ttp.solvers.PoseSolver`)."""
+
+    scale: str = "joint"
+    backend: str = "native"
+    init: str = "closed_form"
+    max_iters: int = 100
+    tol: float | None = None
+    generator: torch.Generator | None = None
+
+    def __post_init__(self) -> None:
+        check_choice(self.scale, "scale", SCALE_MODES)
+        check_choice(self.backend, "backend", BACKENDS)
+        check_choice(self.init, "init", INITS)
+        if not isinstance(self.max_iters, int) or self.max_iters < 1:
+            raise ValueError(f"max_iters: expected a positive int, got {self.max_iters!r}")
+        if self.tol is not None and not (isinstance(self.tol, (int, float)) and self.tol >= 0):
+            raise ValueError(f"tol: expected None or a non-negative float, got {self.tol!r}")
 
 
 class Solved(NamedTuple):
@@ -130,17 +153,10 @@ def initial_state(
     return wp.State(R, t, log_s, c)
 
 
-def solve(
-    data: Correspondences,
-    *,
-    scale_mode: str,
-    init: str,
-    backend: str,
-    max_iters: int,
-    tol: float | None,
-    generator: torch.Generator | None,
-) -> Solved:
+def solve(data: Correspondences, options: SolveOptions) -> Solved:
     """Solve for (R, t, s, c) (c empty when rigid) and return differentiable outputs."""
+    scale_mode, init, backend = options.scale, options.init, options.backend
+    max_iters, tol, generator = options.max_iters, options.tol, options.generator
     free = free_mask(data.num_modes, scale_mode, data.points2d.device)
     tol = wp.default_tolerance(data.points2d.dtype) if tol is None else tol
     fixed_t, fixed_log_s = fixed_similarity(data)

@@ -8,10 +8,9 @@ import torch
 from torch import nn
 
 from ttp.geometry import WeakPerspectiveCamera
-from ttp.geometry.validation import check_choice
 
 from ._inputs import prepare
-from ._solve import BACKENDS, INITS, SCALE_MODES, solve
+from ._solve import SolveOptions, solve
 
 __all__ = ["PoseSolution", "PoseSolver"]
 
@@ -97,18 +96,8 @@ class PoseSolver(nn.Module):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
-        check_choice(scale, "scale", SCALE_MODES)
-        check_choice(backend, "backend", BACKENDS)
-        check_choice(init, "init", INITS)
-        if not isinstance(max_iters, int) or max_iters < 1:
-            raise ValueError(f"max_iters: expected a positive int, got {max_iters!r}")
-        self.scale = scale
-        self.backend = backend
-        self.init = init
-        self.max_iters = max_iters
-        self.tol = tol
+        self.options = SolveOptions(scale, backend, init, max_iters, tol, generator)
         self.check_values = check_values
-        self.generator = generator
 
     def forward(
         self,
@@ -127,15 +116,7 @@ class PoseSolver(nn.Module):
             The :class:`PoseSolution`.
         """
         data = prepare(points2d, points3d, None, weights, 0.0, check_values=self.check_values)
-        out = solve(
-            data,
-            scale_mode=self.scale,
-            init=self.init,
-            backend=self.backend,
-            max_iters=self.max_iters,
-            tol=self.tol,
-            generator=self.generator,
-        )
+        out = solve(data, self.options)
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
         points = data.deform(out.coefficients)
         projected = camera.project(points)

@@ -11,7 +11,7 @@ from ttp.geometry import WeakPerspectiveCamera
 from ttp.geometry.validation import check_choice
 
 from ._inputs import Correspondences, prepare
-from ._solve import BACKENDS, INITS, SCALE_MODES, ridge_coefficients, solve
+from ._solve import SolveOptions, ridge_coefficients, solve
 
 __all__ = ["PoseDeformOutput", "PoseDeformSolver"]
 
@@ -117,22 +117,13 @@ class PoseDeformSolver(nn.Module):
     ) -> None:
         super().__init__()
         check_choice(method, "method", METHODS)
-        check_choice(scale, "scale", SCALE_MODES)
-        check_choice(backend, "backend", BACKENDS)
-        check_choice(init, "init", INITS)
-        for name, value in (("n_iters", n_iters), ("max_iters", max_iters)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}: expected a positive int, got {value!r}")
+        if not isinstance(n_iters, int) or n_iters < 1:
+            raise ValueError(f"n_iters: expected a positive int, got {n_iters!r}")
+        self.options = SolveOptions(scale, backend, init, max_iters, tol, generator)
         self.n_iters = n_iters
         self.gamma = gamma
         self.method = method
-        self.scale = scale
-        self.backend = backend
-        self.init = init
-        self.max_iters = max_iters
-        self.tol = tol
         self.check_values = check_values
-        self.generator = generator
 
     def forward(
         self,
@@ -155,16 +146,8 @@ class PoseDeformSolver(nn.Module):
         data = prepare(
             points2d, template, basis, visibility, self.gamma, check_values=self.check_values
         )
-        options = {
-            "scale_mode": self.scale,
-            "init": self.init,
-            "backend": self.backend,
-            "max_iters": self.max_iters,
-            "tol": self.tol,
-            "generator": self.generator,
-        }
         if self.method == "joint" or data.num_modes == 0:
-            out = solve(data, **options)
+            out = solve(data, self.options)
             c, converged = out.coefficients, out.converged
         else:
             c = data.points2d.new_zeros(data.points2d.shape[0], data.num_modes)
@@ -176,7 +159,7 @@ class PoseDeformSolver(nn.Module):
                     data.basis[..., :0, :, :],
                     data.gamma,
                 )
-                out = solve(rigid, **options)
+                out = solve(rigid, self.options)
                 c = ridge_coefficients(data, out.rotation, out.translation, out.scale)
             converged = out.converged
         vertices = data.deform(c)
