@@ -127,7 +127,7 @@ def initial_state(
     init: str,
     scale_mode: str,
     generator: torch.Generator | None,
-    rounds: int = 3,
+    rounds: int = 1,
 ) -> wp.State:
     """The start of the LM solve (no autograd graph). ``closed_form`` alternates the affine
     camera fit with the ridge solve ``rounds`` times (once when rigid)."""

@@ -72,34 +72,44 @@ class Linearisation(NamedTuple):
     cost: torch.Tensor  # (B,)
     hessian: torch.Tensor  # (B, D, D) Gauss-Newton, J^T V J + gamma on the c block
     gradient: torch.Tensor  # (B, D) minus the half-gradient: J^T V r - gamma c
-    rotated: torch.Tensor  # (B, N, 3)
+    rotated: torch.Tensor  # (B, N, 3) R X
     residual: torch.Tensor  # (B, N, 2)
-    jacobian: torch.Tensor  # (B, N, 2, D) of the projections
+    jacobian: torch.Tensor  # (B, D, N, 2) of the projections, parameters first
+    rotated_basis: torch.Tensor  # (B, K, N, 3) R B
 
 
-def jacobian(state: State, data: Correspondences, rotated: torch.Tensor) -> torch.Tensor:
-    """(B, N, 2, D) Jacobian of the projections in the local coordinates."""
-    s = state.log_scale.exp()[:, None, None]
-    x, y, z = rotated.unbind(-1)
-    zero = torch.zeros_like(x)
-    one = torch.ones_like(x)
-    row_u = torch.stack((zero, s[..., 0] * z, -s[..., 0] * y, one, zero, s[..., 0] * x), -1)
-    row_v = torch.stack((-s[..., 0] * z, zero, s[..., 0] * x, zero, one, s[..., 0] * y), -1)
-    pose = torch.stack((row_u, row_v), dim=-2)  # (B, N, 2, 6)
-    if data.num_modes == 0:
-        return pose
-    modes = s[..., None] * data.rotate_basis(state.rotation)[..., :2].permute(0, 2, 3, 1)
-    return torch.cat((pose, modes), dim=-1)
+def jacobian(state: State, rotated: torch.Tensor, rotated_basis: torch.Tensor) -> torch.Tensor:
+    """(B, D, N, 2) Jacobian of the projections in the local coordinates, parameters first so
+    that ``J^T V J`` is one batched matrix product without copies."""
+    s = state.log_scale.exp()
+    sY = s[:, None, None] * rotated
+    x, y, z = sY.unbind(-1)  # (B, N) each
+    batch, n = x.shape
+    k = rotated_basis.shape[1]
+    J = rotated.new_zeros(batch, 6 + k, n, 2)
+    J[:, 0, :, 1] = -z  # omega_x
+    J[:, 1, :, 0] = z  # omega_y
+    J[:, 2, :, 0] = -y  # omega_z
+    J[:, 2, :, 1] = x
+    J[:, 3, :, 0] = 1.0  # t_x
+    J[:, 4, :, 1] = 1.0  # t_y
+    J[:, 5] = sY[..., :2]  # log-scale
+    if k:
+        J[:, 6:] = s[:, None, None, None] * rotated_basis[..., :2]
+    return J
 
 
 def linearise(state: State, data: Correspondences) -> Linearisation:
     points = shape_points(state, data)
     rotated, projected = project(state, points)
     r = data.points2d - projected
-    J = jacobian(state, data, rotated)
-    vJ = data.visibility[:, :, None, None] * J
-    hessian = torch.einsum("bnid,bnie->bde", vJ, J)
-    gradient = torch.einsum("bnid,bni->bd", vJ, r)
+    W = data.rotate_basis(state.rotation)
+    J = jacobian(state, rotated, W)
+    batch, d, n = J.shape[:3]
+    flat = J.reshape(batch, d, 2 * n)
+    weighted = (J * data.visibility[:, None, :, None]).reshape(batch, d, 2 * n)
+    hessian = weighted @ flat.transpose(-1, -2)
+    gradient = (weighted @ r.reshape(batch, 2 * n, 1)).squeeze(-1)
     value = (data.visibility * (r * r).sum(-1)).sum(-1)
     k = data.num_modes
     if k:
@@ -109,7 +119,7 @@ def linearise(state: State, data: Correspondences) -> Linearisation:
         diag[:, 6:] += gamma
         gradient = gradient - torch.cat((torch.zeros_like(gradient[:, :6]), gamma * c), -1)
         value = value + (gamma * c * c).sum(-1)
-    return Linearisation(value, hessian, gradient, rotated, r, J)
+    return Linearisation(value, hessian, gradient, rotated, r, J, W)
 
 
 def exact_hessian(state: State, data: Correspondences, lin: Linearisation) -> torch.Tensor:
@@ -120,7 +130,11 @@ def exact_hessian(state: State, data: Correspondences, lin: Linearisation) -> to
     rho = torch.cat((lin.residual, torch.zeros_like(lin.residual[..., :1])), -1)
     rho = (v * s[:, None])[..., None] * rho  # (B, N, 3)
     Y = lin.rotated
-    data_grad = torch.einsum("bnid,bn,bni->bd", lin.jacobian, v, lin.residual)
+    data_grad = lin.gradient  # J^T V r, the data part: add back the ridge term
+    if data.num_modes:
+        gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
+        ridge = torch.cat((torch.zeros_like(data_grad[:, :6]), gamma * state.coefficients), -1)
+        data_grad = data_grad + ridge
     H = lin.hessian.clone()
     outer = torch.einsum("bni,bnj->bij", Y, rho)
     dot = (rho * Y).sum((-1, -2))
@@ -132,8 +146,16 @@ def exact_hessian(state: State, data: Correspondences, lin: Linearisation) -> to
     if data.num_modes:
         H[:, 5, 6:] -= data_grad[:, 6:]
         H[:, 6:, 5] -= data_grad[:, 6:]
-        W = data.rotate_basis(state.rotation)  # (B, K, N, 3)
-        cross = torch.linalg.cross(W, rho[:, None].expand_as(W), dim=-1).sum(2)  # (B, K, 3)
+        # sum_i (R B_ik) x rho_i, from M_kab = sum_i W_ika rho_ib.
+        M = torch.einsum("bkna,bnc->bkac", lin.rotated_basis, rho)
+        cross = torch.stack(
+            (
+                M[..., 1, 2] - M[..., 2, 1],
+                M[..., 2, 0] - M[..., 0, 2],
+                M[..., 0, 1] - M[..., 1, 0],
+            ),
+            dim=-1,
+        )  # (B, K, 3)
         H[:, :3, 6:] -= cross.transpose(-1, -2)
         H[:, 6:, :3] -= cross
     return H
@@ -251,10 +273,13 @@ def levenberg_marquardt(
         lower_gradient = restrict(trial_lin.gradient, free).norm(dim=-1) < b.norm(dim=-1)
         better = (trial_lin.cost <= lin.cost) | (within_rounding & (lower_gradient | small))
         accept = ok & better & ~done
-        state = select(accept, trial, state)
-        lin = Linearisation(
-            *(select_any(accept, x, y) for x, y in zip(trial_lin, lin, strict=True))
-        )
+        if bool(accept.all()):  # the common case: no per-sample selection of large tensors
+            state, lin = trial, trial_lin
+        elif bool(accept.any()):
+            state = select(accept, trial, state)
+            lin = Linearisation(
+                *(select_any(accept, x, y) for x, y in zip(trial_lin, lin, strict=True))
+            )
         mu = torch.where(accept, (mu / 10).clamp(min=1e-15), (mu * 4).clamp(max=1e12))
         iterations = iterations + (~done).long()
         done = done | small | ~torch.isfinite(lin.cost)

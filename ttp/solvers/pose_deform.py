@@ -63,8 +63,8 @@ class PoseDeformSolver(nn.Module):
 
     Methods:
 
-    - ``"joint"`` (default): a closed-form start (affine camera fit and ridge solve,
-      alternated three times) refined by damped Newton / Levenberg-Marquardt over all of
+    - ``"joint"`` (default): a closed-form start (the affine camera fit of the template, then
+      one ridge solve) refined by damped Newton / Levenberg-Marquardt over all of
       :math:`(R, t, s, c)` jointly, with the implicit backward of
       ``ttp.solvers.implicit``. It reaches the joint minimum of :math:`l`.
     - ``"alternate"``: the paper's scheme, ``n_iters`` rounds of a pose solve

@@ -112,7 +112,8 @@ def _cost_function_class():
             data, state = self._data_state()
             points = wp.shape_points(state, data)
             rotated, projected = wp.project(state, points)
-            J = wp.jacobian(state, data, rotated)  # (B, N, 2, 6 + K), left perturbation
+            W = data.rotate_basis(state.rotation)
+            J = wp.jacobian(state, rotated, W).permute(0, 2, 3, 1)  # (B, N, 2, 6 + K), left
             weight = self.root_visibility.tensor[..., None, None]
             J = -weight * J
             b = J.shape[0]
