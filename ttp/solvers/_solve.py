@@ -106,13 +106,15 @@ def ridge_coefficients(
     k = data.num_modes
     if k == 0:
         return data.points2d.new_zeros(data.points2d.shape[0], 0)
-    Rt = rotation.transpose(-1, -2)
-    M = scale[:, None, None, None] * data.rotate_basis(rotation)[..., :2]  # (B, K, N, 2)
-    M = M.permute(0, 2, 3, 1)  # (B, N, 2, K)
-    r0 = data.points2d - translation[:, None] - scale[:, None, None] * (data.template @ Rt)[..., :2]
-    vM = data.visibility[..., None, None] * M
-    normal = torch.einsum("bnik,bnil->bkl", vM, M)
-    rhs = torch.einsum("bnik,bni->bk", vM, r0)
+    batch, n = data.points2d.shape[:2]
+    # M_i = s (R B_i)_xy for the image rows only: (B, K, N, 2), flattened to (B, K, 2N).
+    rows = scale[:, None, None] * rotation[:, :2]  # (B, 2, 3)
+    equation = "knd,bed->bkne" if data.basis.ndim == 3 else "bknd,bed->bkne"
+    M = torch.einsum(equation, data.basis, rows).reshape(batch, k, 2 * n)
+    r0 = data.points2d - translation[:, None] - data.template @ rows.transpose(-1, -2)
+    vM = (M.reshape(batch, k, n, 2) * data.visibility[:, None, :, None]).reshape(batch, k, 2 * n)
+    normal = vM @ M.transpose(-1, -2)
+    rhs = (vM @ r0.reshape(batch, 2 * n, 1)).squeeze(-1)
     gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
     eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
     jitter = torch.finfo(normal.dtype).eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1)

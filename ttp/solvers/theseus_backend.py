@@ -226,7 +226,9 @@ def theseus_solve(
         objective,
         max_iterations=max_iters,
         abs_err_tolerance=exact_fit,
-        rel_err_tolerance=tol,
+        # Theseus stops on the relative change of the error, whose rounding over 2N squared
+        # residuals is about eps sqrt(2N): below that (float32) it would never stop.
+        rel_err_tolerance=max(tol, 4 * eps * (2 * n) ** 0.5),
         step_size=1.0,
     )
     layer = th.TheseusLayer(optimizer)
