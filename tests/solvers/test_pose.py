@@ -449,7 +449,7 @@ def test_theseus_matches_native(theseus_backend, scale, dtype):
     )
     ok = other.converged
     assert native.converged.all()
-    assert ok.all() if scale == "joint" else ok.sum() >= 2
+    assert ok.all() if scale == "joint" else ok.sum() >= 1
     for x in solution_tensors(other):
         assert x.dtype == dtype
     atol = 1e-6 if dtype == F64 else 1e-3

@@ -192,5 +192,6 @@ def solve(data: Correspondences, options: SolveOptions) -> Solved:
         fixed_t,
         fixed_log_s,
         *sol.state,
+        sol.exact_hessian,
     )
     return Solved(R, t, log_s.exp(), c, converged, sol.iterations)

@@ -164,8 +164,16 @@ def exact_hessian(state: State, data: Correspondences, lin: Linearisation) -> to
 def half_gradient(state: State, data: Correspondences) -> torch.Tensor:
     """(B, D) the gradient of l/2 in the local coordinates, differentiable in ``data`` and in
     the state's tensors (the implicit backward differentiates it with respect to the data)."""
-    lin = linearise(state, data)
-    return -lin.gradient
+    rotated, projected = project(state, shape_points(state, data))
+    r = data.points2d - projected
+    J = jacobian(state, rotated, data.rotate_basis(state.rotation))
+    batch, d, n = J.shape[:3]
+    weighted = (J * data.visibility[:, None, :, None]).reshape(batch, d, 2 * n)
+    g = -(weighted @ r.reshape(batch, 2 * n, 1)).squeeze(-1)
+    if data.num_modes:
+        gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
+        g = g + torch.cat((torch.zeros_like(g[:, :6]), gamma * state.coefficients), -1)
+    return g
 
 
 def retract(state: State, delta: torch.Tensor, free: torch.Tensor) -> State:
@@ -196,6 +204,7 @@ class Solution(NamedTuple):
     converged: torch.Tensor  # (B,) bool: the stopping test passed
     iterations: torch.Tensor  # (B,) int64
     hessian: torch.Tensor  # (B, D_free, D_free) Gauss-Newton model at the solution
+    exact_hessian: torch.Tensor  # (B, D_free, D_free) exact Hessian there (implicit backward)
 
 
 def default_tolerance(dtype: torch.dtype) -> float:
@@ -286,7 +295,9 @@ def levenberg_marquardt(
         if bool(done.all()):
             break
     hessian = restrict(lin.hessian, free)
-    return Solution(state, lin.cost, done & torch.isfinite(lin.cost), iterations, hessian)
+    exact = restrict(exact_hessian(state, data, lin), free)
+    converged = done & torch.isfinite(lin.cost)
+    return Solution(state, lin.cost, converged, iterations, hessian, exact)
 
 
 def select_any(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

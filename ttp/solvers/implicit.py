@@ -52,7 +52,9 @@ class ImplicitSolution(torch.autograd.Function):
     Inputs: ``free`` (a tuple of D bools, the solved coordinates), the data ``points2d``,
     ``visibility``, ``template``, ``basis``, ``gamma``, the held-fixed ``translation`` and
     ``log_scale`` (ignored where solved), and the (detached) solution ``rotation``,
-    ``translation``, ``log_scale``, ``coefficients``. Outputs: rotation (B, 3, 3), translation
+    ``translation``, ``log_scale``, ``coefficients``, and optionally the exact Hessian of the
+    free coordinates at the solution (B, D_free, D_free; recomputed when None). Outputs:
+    rotation (B, 3, 3), translation
     (B, 2), log_scale (B,), coefficients (B, K); a held-fixed translation or scale is the
     corresponding input, passed through.
     """
@@ -71,6 +73,7 @@ class ImplicitSolution(torch.autograd.Function):
         translation,
         log_scale,
         coefficients,
+        hessian=None,
     ):
         """Pass the solution through (held-fixed translation or scale from their inputs)."""
         translation_out = translation if free[3] else translation_in
@@ -87,7 +90,9 @@ class ImplicitSolution(torch.autograd.Function):
         """Save the data and the solution for the backward."""
         free = inputs[0]
         ctx.free = free
-        ctx.save_for_backward(*inputs[1:8], output[0], output[1], output[2], output[3])
+        ctx.has_hessian = len(inputs) > 12 and inputs[12] is not None
+        hessian = (inputs[12],) if ctx.has_hessian else ()
+        ctx.save_for_backward(*inputs[1:8], *output, *hessian)
 
     @staticmethod
     def backward(ctx, grad_rotation, grad_translation, grad_log_scale, grad_coefficients):
@@ -101,14 +106,17 @@ class ImplicitSolution(torch.autograd.Function):
                 "ttp.solvers: the implicit backward is first order only; double backward "
                 "(create_graph=True) through a solve is not differentiable"
             )
-        (u, v, T, Bs, gamma, t_in, ls_in, R, t, ls, c) = ctx.saved_tensors
+        (u, v, T, Bs, gamma, t_in, ls_in, R, t, ls, c, *saved_hessian) = ctx.saved_tensors
         free = torch.tensor(ctx.free, dtype=torch.bool, device=u.device)
         needs = ctx.needs_input_grad[1:8]
 
         state = State(R, t, ls, c)
         data = Correspondences(u, v, T, Bs, gamma)
         with torch.no_grad():
-            H = restrict(exact_hessian(state, data, linearise(state, data)), free)
+            if saved_hessian:
+                H = saved_hessian[0]
+            else:
+                H = restrict(exact_hessian(state, data, linearise(state, data)), free)
             local = torch.cat(
                 (
                     rotation_gradient_to_local(grad_rotation, R),
@@ -142,4 +150,4 @@ class ImplicitSolution(torch.autograd.Function):
             grads[5] = grads[5] + grad_translation
         if needs[6] and not ctx.free[5]:
             grads[6] = grads[6] + grad_log_scale
-        return (None, *grads, None, None, None, None)
+        return (None, *grads, None, None, None, None, None)

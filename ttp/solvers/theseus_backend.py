@@ -157,9 +157,18 @@ def _levenberg_marquardt_class():
         unchanged) is not declared converged: Theseus' relative-change test would stop it
         there, away from the minimum, on large-residual problems."""
 
+        def reset(self, **kwargs):
+            super().reset(**kwargs)
+            self._stopped = None
+
         def _check_convergence(self, err, last_err):
             moved = (err != last_err) | (err.abs() < self.params.abs_err_tolerance)
-            return super()._check_convergence(err, last_err) & moved
+            converged = super()._check_convergence(err, last_err) & moved
+            # Theseus freezes converged samples (their error no longer changes): keep them so.
+            if getattr(self, "_stopped", None) is not None:
+                converged = converged | self._stopped
+            self._stopped = converged
+            return converged
 
     return LevenbergMarquardt
 
@@ -267,7 +276,7 @@ def theseus_solve(
     with torch.no_grad():
         # Theseus reports CONVERGED when the error stops changing, which also happens after a
         # run of rejected steps away from a minimum: require stationarity too (a Newton
-        # decrement below sqrt(eps) of the cost, on the Gauss-Newton model).
+        # decrement below eps^(3/4) of the cost, on the Gauss-Newton model).
         final = wp.State(R.detach(), t.detach(), log_s.detach(), c.detach())
         lin = wp.linearise(final, detached)
         A = wp.restrict(lin.hessian, free)
@@ -277,7 +286,7 @@ def theseus_solve(
         L, info_chol = torch.linalg.cholesky_ex(A + torch.diag_embed(floor.expand_as(diag)))
         decrement = (torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1) * g).sum(-1)
         stationary = (info_chol == 0) & (
-            decrement <= eps**0.5 * lin.cost + (100 * eps) ** 2 * spread
+            decrement <= eps**0.75 * lin.cost + (100 * eps) ** 2 * spread
         )
         converged = stationary & well_posed(detached, A)
         converged = converged & torch.isfinite(lin.cost)
