@@ -153,18 +153,26 @@ def _levenberg_marquardt_class():
     import theseus as th
 
     class LevenbergMarquardt(th.LevenbergMarquardt):
-        """Theseus' LM, except that a sample whose step was just rejected (its error exactly
-        unchanged) is not declared converged: Theseus' relative-change test would stop it
-        there, away from the minimum, on large-residual problems."""
+        """Theseus' LM, except that one rejected step (error exactly unchanged) does not
+        stop a sample: Theseus' relative-change test would stop it there, away from the
+        minimum, on large-residual problems. Three rejections in a row (the damping grown
+        1331-fold, so the step is a tiny gradient step that still fails) mean the rounding
+        floor and do stop it; converged samples stay converged (Theseus freezes them)."""
 
         def reset(self, **kwargs):
             super().reset(**kwargs)
             self._stopped = None
+            self._rejections = None
 
         def _check_convergence(self, err, last_err):
-            moved = (err != last_err) | (err.abs() < self.params.abs_err_tolerance)
+            unchanged = err == last_err
+            if getattr(self, "_rejections", None) is None:
+                self._rejections = torch.zeros_like(err, dtype=torch.int64)
+            self._rejections = torch.where(unchanged, self._rejections + 1, 0)
+            exact = err.abs() < self.params.abs_err_tolerance
+            moved = ~unchanged | exact
             converged = super()._check_convergence(err, last_err) & moved
-            # Theseus freezes converged samples (their error no longer changes): keep them so.
+            converged = converged | (self._rejections >= 3)
             if getattr(self, "_stopped", None) is not None:
                 converged = converged | self._stopped
             self._stopped = converged
