@@ -13,7 +13,6 @@ import torch
 __all__ = [
     "ShapeError",
     "check_choice",
-    "check_same_batch",
     "check_tensor",
     "format_shape",
 ]
@@ -116,38 +115,6 @@ def check_tensor(
         )
     sizes.update(bound)
     return sizes
-
-
-def check_same_batch(tensors: dict[str, torch.Tensor], *, dims: int) -> None:
-    """Check that tensors share dtype, device and their leading batch dimensions.
-
-    Args:
-        tensors: argument name -> tensor, all already shape-checked.
-        dims: how many trailing dimensions of each tensor are not batch dimensions, in the
-            order of ``tensors`` (an int applies to all).
-
-    Raises:
-        ShapeError: the batch dimensions differ.
-        TypeError: the dtypes or devices differ.
-    """
-    items = list(tensors.items())
-    first_name, first = items[0]
-    first_batch = first.shape[: first.ndim - dims]
-    for name, t in items[1:]:
-        if t.dtype != first.dtype:
-            raise TypeError(
-                f"{name}: expected dtype {first.dtype} like {first_name}, got {t.dtype}"
-            )
-        if t.device != first.device:
-            raise TypeError(
-                f"{name}: expected device {first.device} like {first_name}, got {t.device}"
-            )
-        batch = t.shape[: t.ndim - dims]
-        if batch != first_batch:
-            raise ShapeError(
-                f"{name}: expected batch dimensions {format_shape(tuple(first_batch))} "
-                f"like {first_name}, got {format_shape(tuple(batch))}"
-            )
 
 
 def check_choice(value: object, name: str, choices: Sequence[object]) -> None:

@@ -56,16 +56,6 @@ def project(state: State, points: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return rotated, scale[:, None, None] * rotated[..., :2] + state.translation[:, None, :]
 
 
-def cost(state: State, data: Correspondences) -> torch.Tensor:
-    """(B,) the objective l."""
-    _, projected = project(state, shape_points(state, data))
-    r = data.points2d - projected
-    value = (data.visibility * (r * r).sum(-1)).sum(-1)
-    if data.num_modes:
-        value = value + data.gamma * (state.coefficients**2).sum(-1)
-    return value
-
-
 class Linearisation(NamedTuple):
     """The objective at a state and its Gauss-Newton model (halved: l/2's derivatives)."""
 
