@@ -33,6 +33,19 @@ class Correspondences(NamedTuple):
     def num_modes(self) -> int:
         return self.basis.shape[-3]
 
+    @property
+    def ridge_weight(self) -> torch.Tensor:
+        """``gamma`` shaped to scale (B, K) coefficients: () or (B, 1)."""
+        return self.gamma.reshape(-1, 1) if self.gamma.ndim else self.gamma
+
+    def objective(self, projected: torch.Tensor, coefficients: torch.Tensor) -> torch.Tensor:
+        """(B,) ``l = sum_i v_i |u_i - projected_i|^2 + gamma |c|^2`` (differentiable)."""
+        r = self.points2d - projected
+        value = (self.visibility * (r * r).sum(-1)).sum(-1)
+        if self.num_modes:
+            value = value + (self.ridge_weight * coefficients * coefficients).sum(-1)
+        return value
+
     def deform(self, coefficients: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) ``T + B c`` for coefficients (B, K)."""
         batch = self.points2d.shape[0]

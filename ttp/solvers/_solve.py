@@ -115,7 +115,7 @@ def ridge_coefficients(
     vM = (M.reshape(batch, k, n, 2) * data.visibility[:, None, :, None]).reshape(batch, k, 2 * n)
     normal = vM @ M.transpose(-1, -2)
     rhs = (vM @ r0.reshape(batch, 2 * n, 1)).squeeze(-1)
-    gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
+    gamma = data.ridge_weight
     eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
     jitter = torch.finfo(normal.dtype).eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1)
     system = normal + (gamma + jitter[:, None] + torch.finfo(normal.dtype).tiny)[..., None] * eye

@@ -100,15 +100,13 @@ def linearise(state: State, data: Correspondences) -> Linearisation:
     weighted = (J * data.visibility[:, None, :, None]).reshape(batch, d, 2 * n)
     hessian = weighted @ flat.transpose(-1, -2)
     gradient = (weighted @ r.reshape(batch, 2 * n, 1)).squeeze(-1)
-    value = (data.visibility * (r * r).sum(-1)).sum(-1)
-    k = data.num_modes
-    if k:
-        c = state.coefficients
-        gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
+    value = data.objective(projected, state.coefficients)
+    if data.num_modes:
+        gamma = data.ridge_weight
         diag = hessian.diagonal(dim1=-2, dim2=-1)
         diag[:, 6:] += gamma
-        gradient = gradient - torch.cat((torch.zeros_like(gradient[:, :6]), gamma * c), -1)
-        value = value + (gamma * c * c).sum(-1)
+        ridge = gamma * state.coefficients
+        gradient = gradient - torch.cat((torch.zeros_like(gradient[:, :6]), ridge), -1)
     return Linearisation(value, hessian, gradient, rotated, r, J, W)
 
 
@@ -122,7 +120,7 @@ def exact_hessian(state: State, data: Correspondences, lin: Linearisation) -> to
     Y = lin.rotated
     data_grad = lin.gradient  # J^T V r, the data part: add back the ridge term
     if data.num_modes:
-        gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
+        gamma = data.ridge_weight
         ridge = torch.cat((torch.zeros_like(data_grad[:, :6]), gamma * state.coefficients), -1)
         data_grad = data_grad + ridge
     H = lin.hessian.clone()
@@ -161,7 +159,7 @@ def half_gradient(state: State, data: Correspondences) -> torch.Tensor:
     weighted = (J * data.visibility[:, None, :, None]).reshape(batch, d, 2 * n)
     g = -(weighted @ r.reshape(batch, 2 * n, 1)).squeeze(-1)
     if data.num_modes:
-        gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma
+        gamma = data.ridge_weight
         g = g + torch.cat((torch.zeros_like(g[:, :6]), gamma * state.coefficients), -1)
     return g
 

@@ -120,8 +120,7 @@ class PoseSolver(nn.Module):
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
         points = data.deform(out.coefficients)
         projected = camera.project(points)
-        r = data.points2d - projected
-        cost = (data.visibility * (r * r).sum(-1)).sum(-1)
+        cost = data.objective(projected, out.coefficients)
         return PoseSolution(
             out.rotation,
             out.translation,

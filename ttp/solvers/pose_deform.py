@@ -165,10 +165,7 @@ class PoseDeformSolver(nn.Module):
         vertices = data.deform(c)
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
         projected = camera.project(vertices)
-        r = data.points2d - projected
-        cost = (data.visibility * (r * r).sum(-1)).sum(-1)
-        if data.num_modes:
-            cost = cost + data.gamma * (c * c).sum(-1)
+        cost = data.objective(projected, c)
         return PoseDeformOutput(
             out.rotation, out.translation, out.scale, c, vertices, projected, cost, converged
         )

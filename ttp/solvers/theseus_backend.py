@@ -229,7 +229,7 @@ def theseus_solve(
     objective = th.Objective(dtype=dtype)
     objective.add(cost)
     if k:
-        gamma = data.gamma.reshape(-1, 1) if data.gamma.ndim else data.gamma.reshape(1, 1)
+        gamma = data.ridge_weight
         prior_weight = th.ScaleCostWeight(
             th.Variable(_SqrtFiniteGrad.apply(gamma).expand(b, 1).contiguous(), name="ridge")
         )
