@@ -16,6 +16,17 @@ import numpy as np
 import pytest
 import torch
 from builders import HARD_ANGLES, axis_angles_at, random_axis_angles, random_rotations, rotations_at
+from geometry_checks import (
+    asin_angle,
+    assert_close,
+    from_axis_angles,
+    from_rotations,
+    tangent_part,
+    threshold_angles,
+    to_numpy,
+    unit,
+    weighted_gradient,
+)
 from hypothesis import assume, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -63,32 +74,6 @@ PI_AXES = (
 # ----------------------------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------------------------
-
-
-def to_numpy(t: torch.Tensor) -> np.ndarray:
-    return t.detach().cpu().to(F64).numpy()
-
-
-def assert_close(actual: torch.Tensor, expected, tol: dict[str, float]) -> None:
-    """``actual`` (any dtype/device) against a float64 reference, with the dtype's tolerances."""
-    expected = torch.tensor(np.array(expected), dtype=F64)
-    torch.testing.assert_close(actual.detach().cpu().to(F64), expected, **tol)
-
-
-def unit(axis) -> torch.Tensor:
-    a = torch.as_tensor(axis, dtype=F64)
-    return a / a.norm()
-
-
-def threshold_angles(
-    series: tuple[SeriesFunction, ...], dtype: torch.dtype, to_angle: Callable[[float], float]
-) -> list[float]:
-    """Each series' switch angle and angles just either side of it (1e-4 relative)."""
-    out = []
-    for s in series:
-        t = to_angle(s.threshold(dtype))
-        out += [t * (1 - 1e-4), t, t * (1 + 1e-4)]
-    return out
 
 
 def up_to_sign(actual: np.ndarray, reference: np.ndarray, ambiguous: np.ndarray) -> np.ndarray:
@@ -149,20 +134,8 @@ def reference_6d_to_matrix(x: np.ndarray) -> np.ndarray:
     return np.stack(out).reshape(*x.shape[:-1], 3, 3)
 
 
-def _asin_angle(x: float) -> float:
-    return math.asin(math.sqrt(x))
-
-
 def _half_asin_angle(x: float) -> float:
     return 2 * math.asin(math.sqrt(x))
-
-
-def _from_axis_angles(angles, dtype, generator):
-    return axis_angles_at(angles, generator=generator).to(dtype)
-
-
-def _from_rotations(angles, dtype, generator):
-    return rotations_at(angles, generator=generator, dtype=dtype)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -194,13 +167,13 @@ CASES = {
         standardize_quaternion, "quaternion", (4,), (4,), quaternions_at
     ),
     "quaternion_to_matrix": Case(quaternion_to_matrix, "quaternion", (4,), (3, 3), quaternions_at),
-    "matrix_to_quaternion": Case(matrix_to_quaternion, "matrix", (3, 3), (4,), _from_rotations),
+    "matrix_to_quaternion": Case(matrix_to_quaternion, "matrix", (3, 3), (4,), from_rotations),
     "axis_angle_to_quaternion": Case(
         axis_angle_to_quaternion,
         "axis_angle",
         (3,),
         (4,),
-        _from_axis_angles,
+        from_axis_angles,
         (COS_HALF, SIN_HALF_OVER_THETA),
     ),
     "quaternion_to_axis_angle": Case(
@@ -213,15 +186,15 @@ CASES = {
         _half_asin_angle,
     ),
     "axis_angle_to_matrix": Case(
-        axis_angle_to_matrix, "axis_angle", (3,), (3, 3), _from_axis_angles, _EXP
+        axis_angle_to_matrix, "axis_angle", (3,), (3, 3), from_axis_angles, _EXP
     ),
     "matrix_to_axis_angle": Case(
-        matrix_to_axis_angle, "matrix", (3, 3), (3,), _from_rotations, (ASIN_OVER,), _asin_angle
+        matrix_to_axis_angle, "matrix", (3, 3), (3,), from_rotations, (ASIN_OVER,), asin_angle
     ),
     "rotation_6d_to_matrix": Case(
         rotation_6d_to_matrix, "rotation_6d", (6,), (3, 3), rotations_6d_at
     ),
-    "matrix_to_rotation_6d": Case(matrix_to_rotation_6d, "matrix", (3, 3), (6,), _from_rotations),
+    "matrix_to_rotation_6d": Case(matrix_to_rotation_6d, "matrix", (3, 3), (6,), from_rotations),
 }
 case_names = pytest.mark.parametrize("name", list(CASES))
 
@@ -558,21 +531,6 @@ def test_axis_angle_to_quaternion_gradient_at_zero_is_exact(dtype, device):
     jac = torch.autograd.functional.jacobian(axis_angle_to_quaternion, w)
     expected = torch.cat((torch.zeros(1, 3), 0.5 * torch.eye(3))).to(F64)
     torch.testing.assert_close(jac.cpu().to(F64), expected, atol=0, rtol=0)
-
-
-def weighted_gradient(fn, x: torch.Tensor, seed: int = 0) -> torch.Tensor:
-    """The gradient of ``sum(fn(x) * M)`` for a fixed random ``M``, the same for every row."""
-    x = x.detach().clone().requires_grad_()
-    out = fn(x)
-    M = torch.randn(out.shape[1:], generator=torch.Generator().manual_seed(seed), dtype=F64)
-    (g,) = torch.autograd.grad((out * M.to(out.dtype)).sum(), x)
-    return g.to(F64)
-
-
-def tangent_part(G: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
-    """The projection of a Euclidean gradient onto the tangent space of SO(3) at ``R``."""
-    A = R.transpose(-1, -2) @ G
-    return R @ (0.5 * (A - A.transpose(-1, -2)))
 
 
 def relative_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

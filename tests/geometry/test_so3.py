@@ -16,6 +16,17 @@ import numpy as np
 import pytest
 import torch
 from builders import HARD_ANGLES, axis_angles_at, random_axis_angles, random_rotations, rotations_at
+from geometry_checks import (
+    asin_angle,
+    assert_close,
+    from_axis_angles,
+    from_rotations,
+    tangent_part,
+    threshold_angles,
+    to_numpy,
+    unit,
+    weighted_gradient,
+)
 from hypothesis import assume, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -71,32 +82,6 @@ PI_AXES = (
 # ----------------------------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------------------------
-
-
-def to_numpy(t: torch.Tensor) -> np.ndarray:
-    return t.detach().cpu().to(F64).numpy()
-
-
-def assert_close(actual: torch.Tensor, expected, tol: dict[str, float]) -> None:
-    """``actual`` (any dtype/device) against a float64 reference, with the dtype's tolerances."""
-    expected = torch.tensor(np.array(expected), dtype=F64)
-    torch.testing.assert_close(actual.detach().cpu().to(F64), expected, **tol)
-
-
-def unit(axis) -> torch.Tensor:
-    a = torch.as_tensor(axis, dtype=F64)
-    return a / a.norm()
-
-
-def threshold_angles(
-    series: tuple[SeriesFunction, ...], dtype: torch.dtype, to_angle: Callable[[float], float]
-) -> list[float]:
-    """Each series' switch angle and angles just either side of it (1e-4 relative)."""
-    out = []
-    for s in series:
-        t = to_angle(s.threshold(dtype))
-        out += [t * (1 - 1e-4), t, t * (1 + 1e-4)]
-    return out
 
 
 def scipy_exp(w: torch.Tensor) -> np.ndarray:
@@ -173,18 +158,6 @@ def fd_jacobian(w: np.ndarray, side: str, eps: float = 1e-6) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
-def _from_axis_angles(angles, dtype, generator):
-    return axis_angles_at(angles, generator=generator).to(dtype)
-
-
-def _from_rotations(angles, dtype, generator):
-    return rotations_at(angles, generator=generator, dtype=dtype)
-
-
-def _asin_angle(x: float) -> float:
-    return math.asin(math.sqrt(x))
-
-
 @dataclass(frozen=True)
 class Case:
     fn: Callable[[torch.Tensor], torch.Tensor]
@@ -203,25 +176,25 @@ class Case:
 _JAC = (ONE_MINUS_COS_OVER_THETA2, THETA_MINUS_SIN_OVER_THETA3)
 _JAC_INV = (INVERSE_JACOBIAN_COEFFICIENT,)
 CASES = {
-    "so3_hat": Case(so3_hat, "omega", (3,), (3, 3), "(..., 3)", _from_axis_angles),
-    "so3_vee": Case(so3_vee, "matrix", (3, 3), (3,), "(..., 3, 3)", _from_rotations),
+    "so3_hat": Case(so3_hat, "omega", (3,), (3, 3), "(..., 3)", from_axis_angles),
+    "so3_vee": Case(so3_vee, "matrix", (3, 3), (3,), "(..., 3, 3)", from_rotations),
     "so3_exp": Case(
         so3_exp,
         "axis_angle",
         (3,),
         (3, 3),
         "(..., 3)",
-        _from_axis_angles,
+        from_axis_angles,
         (SIN_OVER_THETA, ONE_MINUS_COS_OVER_THETA2),
     ),
     "so3_log": Case(
-        so3_log, "rotation", (3, 3), (3,), "(..., 3, 3)", _from_rotations, (ASIN_OVER,), _asin_angle
+        so3_log, "rotation", (3, 3), (3,), "(..., 3, 3)", from_rotations, (ASIN_OVER,), asin_angle
     ),
     "so3_left_jacobian": Case(
-        so3_left_jacobian, "axis_angle", (3,), (3, 3), "(..., 3)", _from_axis_angles, _JAC
+        so3_left_jacobian, "axis_angle", (3,), (3, 3), "(..., 3)", from_axis_angles, _JAC
     ),
     "so3_right_jacobian": Case(
-        so3_right_jacobian, "axis_angle", (3,), (3, 3), "(..., 3)", _from_axis_angles, _JAC
+        so3_right_jacobian, "axis_angle", (3,), (3, 3), "(..., 3)", from_axis_angles, _JAC
     ),
     "so3_left_jacobian_inverse": Case(
         so3_left_jacobian_inverse,
@@ -229,7 +202,7 @@ CASES = {
         (3,),
         (3, 3),
         "(..., 3)",
-        _from_axis_angles,
+        from_axis_angles,
         _JAC_INV,
     ),
     "so3_right_jacobian_inverse": Case(
@@ -238,7 +211,7 @@ CASES = {
         (3,),
         (3, 3),
         "(..., 3)",
-        _from_axis_angles,
+        from_axis_angles,
         _JAC_INV,
     ),
 }
@@ -645,21 +618,6 @@ def test_finite_values_and_gradients_at_singular_angles(name, dtype, device, gen
         assert torch.isfinite(gi).all(), xi
 
 
-def weighted_gradient(fn, x: torch.Tensor, seed: int = 0) -> torch.Tensor:
-    """The gradient of ``sum(fn(x) * M)`` for a fixed random ``M``, the same for every row."""
-    x = x.detach().clone().requires_grad_()
-    out = fn(x)
-    M = torch.randn(out.shape[1:], generator=torch.Generator().manual_seed(seed), dtype=F64)
-    (g,) = torch.autograd.grad((out * M.to(out.dtype)).sum(), x)
-    return g.to(F64)
-
-
-def tangent_part(G: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
-    """The projection of a Euclidean gradient onto the tangent space of SO(3) at ``R``."""
-    A = R.transpose(-1, -2) @ G
-    return R @ (0.5 * (A - A.transpose(-1, -2)))
-
-
 def relative_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Per-row ``|a - b| / |b|`` over everything but the first dimension."""
     return (a - b).flatten(1).norm(dim=-1) / b.flatten(1).norm(dim=-1)
@@ -691,7 +649,7 @@ def test_float32_gradients_match_float64(name, generator):
 
 def test_so3_log_riemannian_gradient_is_dtype_independent(generator):
     """The tangent part of the float32 gradient of so3_log matches float64's at the same input."""
-    angles = DTYPE_ANGLES + threshold_angles((ASIN_OVER,), torch.float32, _asin_angle)
+    angles = DTYPE_ANGLES + threshold_angles((ASIN_OVER,), torch.float32, asin_angle)
     R = rotations_at(angles, generator=generator, dtype=torch.float32)
     R64 = R.to(F64)
     t32 = tangent_part(weighted_gradient(so3_log, R), R64)
@@ -703,7 +661,7 @@ def test_so3_log_riemannian_gradient_is_dtype_independent(generator):
 def test_so3_log_riemannian_gradient_is_continuous_across_branches(where):
     """Just below and just above a branch switch, the tangent part of the gradient agrees."""
     axis = unit((0.3, -0.8, 0.52))
-    t = _asin_angle(ASIN_OVER.threshold(F64)) if where == "series_switch" else math.pi / 2
+    t = asin_angle(ASIN_OVER.threshold(F64)) if where == "series_switch" else math.pi / 2
     R = so3_exp(axis[None] * torch.tensor([t * (1 - 1e-7), t * (1 + 1e-7)], dtype=F64)[:, None])
     # the two inputs really are on different branches
     s2 = (so3_vee(R) ** 2).sum(-1)
@@ -724,7 +682,7 @@ def test_so3_log_euclidean_gradient_does_not_depend_on_the_series_branch(where):
     form at 0.3) for the same matrix."""
     axis = unit((0.3, -0.8, 0.52))
     if where == "float64_series_switch":
-        t = _asin_angle(ASIN_OVER.threshold(F64))
+        t = asin_angle(ASIN_OVER.threshold(F64))
         R = so3_exp(axis[None] * torch.tensor([t * (1 - 1e-7), t * (1 + 1e-7)], dtype=F64)[:, None])
         G = weighted_gradient(so3_log, R)
         assert relative_error(G[:1], G[1:]).item() < 1e-5
