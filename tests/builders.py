@@ -57,3 +57,42 @@ def rotations_at(
 ) -> torch.Tensor:
     """(len(angles), 3, 3) rotations by the given angles about random axes."""
     return so3_exp(axis_angles_at(angles, generator=generator, dtype=torch.float64)).to(dtype)
+
+
+def template_mesh(dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor, str]:
+    """``(verts (642, 3), faces (1280, 3), name)``: the bird template when the shared data is
+    present, otherwise an icosphere of the same size; normalised (zero mean, unit RMS radius)."""
+    import trimesh
+
+    from ttp.geometry import load_mesh, normalize_verts
+
+    path = shared_data_dir() / "templates" / "bird.obj"
+    if path.is_file():
+        verts, faces = load_mesh(path, dtype=dtype)
+        name = "bird"
+    else:
+        sphere = trimesh.creation.icosphere(subdivisions=3)
+        verts = torch.as_tensor(sphere.vertices, dtype=dtype)
+        faces = torch.as_tensor(sphere.faces, dtype=torch.int64)
+        name = "icosphere"
+    return normalize_verts(verts), faces, name
+
+
+def projected_meshes(
+    verts: torch.Tensor,
+    batch: int,
+    *,
+    scale: float = 0.45,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """``(batch, N, 3)`` NDC copies of ``verts (N, 3)`` under random rotations, at ``scale``
+    and a small random offset, as the rasteriser takes them (x, y and depth)."""
+    from ttp.geometry import WeakPerspectiveCamera
+
+    rotation = random_rotation(batch, generator=generator, dtype=verts.dtype)
+    offset = 0.1 * torch.randn(batch, 2, generator=generator, dtype=torch.float64)
+    camera = WeakPerspectiveCamera(
+        rotation, offset.to(verts.dtype), torch.full((batch,), scale, dtype=verts.dtype)
+    )
+    points = verts.expand(batch, -1, -1)
+    return torch.cat((camera.project(points), camera.depth(points)[..., None]), dim=-1)

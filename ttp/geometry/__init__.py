@@ -45,7 +45,7 @@ from .so3 import (
     so3_right_jacobian_inverse,
     so3_vee,
 )
-from .validation import ShapeError, check_tensor
+from .validation import ShapeError, check_choice, check_faces, check_tensor
 
 __all__ = [
     "LoopSubdivision",
@@ -53,6 +53,8 @@ __all__ = [
     "WeakPerspectiveCamera",
     "axis_angle_to_matrix",
     "axis_angle_to_quaternion",
+    "check_choice",
+    "check_faces",
     "check_tensor",
     "face_areas",
     "face_normals",

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 
 from ._series import safe_norm
-from .validation import check_tensor
+from .validation import check_faces, check_tensor
 
 __all__ = [
     "LoopSubdivision",
@@ -35,20 +35,9 @@ __all__ = [
 
 def _check_mesh(verts: torch.Tensor, faces: torch.Tensor) -> None:
     check_tensor(verts, "verts", (..., None, 3))
-    _check_faces(faces, verts.shape[-2])
+    check_faces(faces, verts.shape[-2])
     if faces.device != verts.device:
         raise TypeError(f"faces: expected device {verts.device} like verts, got {faces.device}")
-
-
-def _check_faces(faces: torch.Tensor, num_verts: int | None = None) -> None:
-    check_tensor(faces, "faces", (None, 3), floating=False)
-    if num_verts is not None and faces.numel() and int(faces.max()) >= num_verts:
-        raise ValueError(
-            f"faces: indices must be below the number of vertices {num_verts}, "
-            f"got {int(faces.max())}"
-        )
-    if faces.numel() and int(faces.min()) < 0:
-        raise ValueError(f"faces: indices must be non-negative, got {int(faces.min())}")
 
 
 def load_mesh(
@@ -136,7 +125,7 @@ def mesh_edges(faces: torch.Tensor) -> torch.Tensor:
                 [1, 2],
                 [2, 3]])
     """
-    _check_faces(faces)
+    check_faces(faces)
     return _unique_edges(faces)[0]
 
 
@@ -172,7 +161,7 @@ def vertex_adjacency(faces: torch.Tensor, num_verts: int) -> torch.Tensor:
                 [1., 1., 0., 0.],
                 [0., 0., 0., 0.]])
     """
-    _check_faces(faces, num_verts)
+    check_faces(faces, num_verts)
     edges = _unique_edges(faces)[0]
     index = torch.cat((edges.T, edges.T.flip(0)), dim=1)
     values = torch.ones(index.shape[1], device=faces.device)

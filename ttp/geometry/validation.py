@@ -13,6 +13,7 @@ import torch
 __all__ = [
     "ShapeError",
     "check_choice",
+    "check_faces",
     "check_tensor",
     "format_shape",
 ]
@@ -130,3 +131,32 @@ def check_choice(value: object, name: str, choices: Sequence[object]) -> None:
     if value not in choices:
         valid = ", ".join(repr(c) for c in choices)
         raise ValueError(f"{name}: expected one of {valid}, got {value!r}")
+
+
+def check_faces(faces: object, num_verts: int | None = None, name: str = "faces") -> None:
+    """Check a ``(F, 3)`` integer face tensor, and that its indices lie in ``[0, num_verts)``.
+
+    Unlike :func:`check_tensor` this reads the values (two reductions over ``F x 3`` integers),
+    since an index out of range would otherwise fail later with an unhelpful message or,
+    on some devices, not at all.
+
+    Raises:
+        TypeError: ``faces`` is not an integer tensor.
+        ShapeError: ``faces`` is not ``(F, 3)``.
+        ValueError: an index is negative or not below ``num_verts``.
+
+    Example:
+        >>> check_faces(torch.tensor([[0, 1, 2]]), num_verts=3)
+        >>> check_faces(torch.tensor([[0, 1, 3]]), num_verts=3)
+        Traceback (most recent call last):
+        ...
+        ValueError: faces: indices must be below the number of vertices 3, got 3
+    """
+    check_tensor(faces, name, (None, 3), floating=False)
+    if num_verts is not None and faces.numel() and int(faces.max()) >= num_verts:
+        raise ValueError(
+            f"{name}: indices must be below the number of vertices {num_verts}, "
+            f"got {int(faces.max())}"
+        )
+    if faces.numel() and int(faces.min()) < 0:
+        raise ValueError(f"{name}: indices must be non-negative, got {int(faces.min())}")

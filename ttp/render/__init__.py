@@ -1,7 +1,37 @@
 """A differentiable rasteriser in pure PyTorch (imports only ``ttp.geometry``).
 
-Rasterisation, soft silhouettes, vertex visibility and attribute interpolation arrive with
-the rendering issue; the package exists now so that the layering is fixed.
+Meshes arrive already projected to NDC (``x`` right, ``y`` down, ``z`` depth, nearer is smaller;
+:func:`project_mesh` does it for a weak-perspective camera). :func:`rasterize` gives the
+z-buffer fragments, :func:`interpolate` carries per-vertex attributes to pixels,
+:func:`soft_silhouette` is the differentiable mask, :func:`vertex_visibility` reads the z-buffer
+at each vertex, and :func:`render_texture` / :func:`render_mirrored_texture` texture a mesh from
+the input image at its regressed 2D points.
+
+Example:
+    >>> import torch
+    >>> from ttp.render import rasterize, soft_silhouette
+    >>> verts = torch.tensor([[[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [-0.5, 0.5, 0.0]]])
+    >>> faces = torch.tensor([[0, 1, 2]])
+    >>> rasterize(verts, faces, image_size=16).foreground.sum().item()
+    36
+    >>> soft_silhouette(verts, faces, image_size=16).shape
+    torch.Size([1, 16, 16])
 """
 
-__all__: list[str] = []
+from .interpolate import interpolate
+from .rasterize import Fragments, rasterize
+from .silhouette import soft_silhouette
+from .texture import TexturedRender, project_mesh, render_mirrored_texture, render_texture
+from .visibility import vertex_visibility
+
+__all__ = [
+    "Fragments",
+    "TexturedRender",
+    "interpolate",
+    "project_mesh",
+    "rasterize",
+    "render_mirrored_texture",
+    "render_texture",
+    "soft_silhouette",
+    "vertex_visibility",
+]

@@ -1,0 +1,126 @@
+"""Which vertices the camera sees: an exact depth test at each vertex's own image position."""
+
+from __future__ import annotations
+
+import torch
+
+from ._candidates import (
+    bbox_candidates,
+    check_mesh_batch,
+    edge_functions,
+    face_corners,
+    image_hw,
+    renderable_faces,
+)
+
+__all__ = ["vertex_visibility"]
+
+
+def vertex_visibility(
+    verts: torch.Tensor,
+    faces: torch.Tensor,
+    image_size: int | tuple[int, int],
+    *,
+    depth_tolerance: float | None = None,
+) -> torch.Tensor:
+    r"""Visibility of every vertex: no other surface in front of it at its own image position.
+
+    Vertex :math:`i` at :math:`(x_i, y_i, z_i)` is hidden when a face that does not have it as
+    a corner covers the point :math:`(x_i, y_i)` at a depth :math:`z < z_i - \tau`. This is the
+    z-buffer test of TTP's visibility target evaluated exactly at the vertex rather than at
+    the nearest pixel centre, which is what ray casting towards the camera computes: a
+    z-buffer read at a pixel centre up to half a pixel away needs a depth tolerance that
+    either lets thin occluders (wings, ears) through or hides vertices on steep surfaces,
+    and on the bird template it disagreed with ray casting on about 6% of the vertices. The
+    faces around the vertex are left out because they only touch the line of sight at the
+    vertex. Vertices projecting outside the image are not visible.
+
+    The test reuses the rasteriser's binning: each face lists the pixels its bounding box
+    overlaps, each pixel the vertices inside it, and only those (face, vertex) pairs are
+    tested, so ``image_size`` sets the bins (and the image bounds), not the accuracy.
+
+    Args:
+        verts: (B, N, 3) vertices in NDC (x right, y down, z depth, nearer is smaller).
+        faces: (F, 3) int64 faces.
+        image_size: ``S`` or ``(H, W)``: the image whose bounds count as visible.
+        depth_tolerance: :math:`\tau`, in NDC depth units; ``None`` for a thousandth of a
+            pixel width, :math:`10^{-3} \cdot 2 / \min(H, W)`.
+
+    Returns:
+        (B, N) bool.
+
+    Note:
+        Not differentiable (a boolean); it is the target of the visibility loss. Faces of zero
+        screen area and faces with a non-finite corner hide nothing; a vertex with a
+        non-finite coordinate is not visible.
+
+    Example:
+        >>> verts = torch.tensor([[[-0.9, -0.9, 0.0], [0.9, -0.9, 0.0], [-0.9, 0.9, 0.0],
+        ...                        [-0.3, -0.3, 1.0]]])  # a fourth vertex behind the face
+        >>> faces = torch.tensor([[0, 1, 2]])
+        >>> vertex_visibility(verts, faces, image_size=32)
+        tensor([[ True,  True,  True, False]])
+    """
+    check_mesh_batch(verts, faces)
+    height, width = image_hw(image_size)
+    if depth_tolerance is None:
+        depth_tolerance = 1e-3 * 2 / min(height, width)
+    elif isinstance(depth_tolerance, bool) or not isinstance(depth_tolerance, (int, float)):
+        raise TypeError(f"depth_tolerance: expected a number or None, got {depth_tolerance!r}")
+    elif not depth_tolerance >= 0:
+        raise ValueError(f"depth_tolerance: expected a non-negative number, got {depth_tolerance}")
+    with torch.no_grad():
+        return _visible(verts.detach(), faces, height, width, depth_tolerance)
+
+
+def _visible(
+    verts: torch.Tensor, faces: torch.Tensor, height: int, width: int, tolerance: float
+) -> torch.Tensor:
+    batch, num_verts = verts.shape[:2]
+    num_faces = faces.shape[0]
+    x, y, z = verts.unbind(-1)
+    inside = (x.abs() <= 1) & (y.abs() <= 1) & torch.isfinite(z)
+    # the pixel whose square holds each vertex (the right/bottom image edge joins the last one)
+    col = torch.where(inside, (x + 1) * (width / 2), torch.zeros_like(x)).long().clamp(0, width - 1)
+    row = torch.where(inside, (y + 1) * (height / 2), torch.zeros_like(y)).long()
+    row = row.clamp(0, height - 1)
+    batch_idx = torch.arange(batch, device=verts.device)[:, None]
+    pixel = ((batch_idx * height + row) * width + col)[inside]
+    vertex = torch.arange(batch * num_verts, device=verts.device).reshape(batch, num_verts)[inside]
+    if num_faces == 0 or vertex.numel() == 0:
+        return inside
+
+    # vertices grouped by pixel
+    order = torch.argsort(pixel, stable=True)
+    pixel, vertex = pixel[order], vertex[order]
+    per_pixel = torch.bincount(pixel, minlength=batch * height * width)
+    first = torch.cumsum(per_pixel, 0) - per_pixel
+
+    # (face, pixel) pairs, boxes grown by a pixel so that a vertex anywhere in a pixel's square
+    # meets every face whose box reaches it, then (face, vertex) pairs
+    corners = face_corners(verts, faces)
+    area2, keep = renderable_faces(corners, cull_backfaces=False)
+    cand = bbox_candidates(corners, keep, height, width, margin=2 / min(height, width))
+    count = per_pixel[cand.pixel]
+    face = torch.repeat_interleave(cand.face, count)
+    start = torch.repeat_interleave(first[cand.pixel], count)
+    offset = torch.arange(face.numel(), device=face.device) - torch.repeat_interleave(
+        torch.cumsum(count, 0) - count, count
+    )
+    vertex = vertex[start + offset]
+
+    local_vertex = vertex % num_verts
+    local_face = face % num_faces
+    incident = (faces[local_face] == local_vertex[:, None]).any(-1)
+    face, vertex = face[~incident], vertex[~incident]
+    fc = corners.reshape(batch * num_faces, 3, 3)[face]
+    point = verts.reshape(batch * num_verts, 3)[vertex]
+    w0, w1, w2 = edge_functions(fc[..., :2], point[:, 0], point[:, 1])
+    a2 = area2.reshape(-1)[face]
+    sign = torch.sign(a2)
+    covers = (w0 * sign >= 0) & (w1 * sign >= 0) & (w2 * sign >= 0)
+    depth = (w0 * fc[:, 0, 2] + w1 * fc[:, 1, 2] + w2 * fc[:, 2, 2]) / a2
+    occluded = covers & (depth < point[:, 2] - tolerance)
+    hidden = torch.zeros(batch * num_verts, dtype=torch.bool, device=verts.device)
+    hidden[vertex[occluded]] = True
+    return inside & ~hidden.reshape(batch, num_verts)
