@@ -20,6 +20,12 @@ settings.register_profile(
 settings.register_profile("dev", max_examples=300, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
+
+def pytest_configure(config: pytest.Config) -> None:
+    # The tests run many tiny ops, for which intra-op threads cost more than they give, and on
+    # a loaded 2-core machine they oversubscribe it (5-20x slower); TTP_TEST_THREADS overrides.
+    torch.set_num_threads(int(os.environ.get("TTP_TEST_THREADS", "1")))
+
 #: absolute/relative tolerances by dtype, for values that should agree to rounding
 TOLERANCES = {
     torch.float32: {"atol": 1e-5, "rtol": 1e-5},

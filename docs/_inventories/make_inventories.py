@@ -117,6 +117,7 @@ TORCH = [
         "generated/torch.nn.Module.html#torch.nn.Module",
     ),
     ("torch.nn.functional.grid_sample", "py:function", "generated/$.html#$"),
+    ("torch.nn.functional.binary_cross_entropy", "py:function", "generated/$.html#$"),
     ("torch.sparse_coo_tensor", "py:function", "generated/$.html#$"),
 ]
 
