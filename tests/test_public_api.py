@@ -20,6 +20,7 @@ PUBLIC = {
         "face_areas",
         "face_normals",
         "geodesic_distance",
+        "is_closed",
         "keypoint_matrix",
         "load_keypoints",
         "load_mesh",
@@ -100,7 +101,20 @@ PUBLIC = {
         "voxel_iou",
     ],
     "ttp.models": [],
-    "ttp.data": [],
+    "ttp.data": [
+        "CategoryTemplate",
+        "ImageCollection",
+        "PoseDistribution",
+        "SyntheticCategory",
+        "bend_modes",
+        "bird_template",
+        "camera_from_batch",
+        "keypoint_flip_from_names",
+        "load_template",
+        "mirror_permutation",
+        "part_weights",
+        "write_image_collection",
+    ],
 }
 
 

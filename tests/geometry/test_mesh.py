@@ -867,3 +867,33 @@ def test_load_keypoints_lists_and_errors(tmp_path):
         load_keypoints(bad)
     with pytest.raises(FileNotFoundError):
         load_keypoints(Path(tmp_path) / "missing.json")
+
+
+def test_is_closed() -> None:
+    import trimesh
+
+    from ttp.geometry import is_closed
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    faces = torch.as_tensor(sphere.faces)
+    assert is_closed(faces)
+    assert not is_closed(faces[1:])  # a hole
+    assert not is_closed(torch.cat((faces[:1].flip(1), faces[1:])))  # one face turned over
+    assert not is_closed(torch.cat((faces, faces[:1])))  # a duplicated face
+    assert not is_closed(torch.zeros(0, 3, dtype=torch.int64))
+    with pytest.raises(TypeError, match="faces"):
+        is_closed(faces.float())
+
+
+def test_is_closed_on_templates(shared_data) -> None:
+    """Against trimesh's watertight and winding checks, on the real templates and on each with
+    a face removed."""
+    import trimesh
+
+    from ttp.geometry import is_closed, load_mesh
+
+    for name in ("bird", "horse", "cow", "spot"):
+        verts, faces = load_mesh(shared_data / "templates" / f"{name}.obj")
+        for f in (faces, faces[1:]):
+            mesh = trimesh.Trimesh(verts.numpy(), f.numpy(), process=False)
+            assert is_closed(f) == (mesh.is_watertight and mesh.is_winding_consistent), name

@@ -91,3 +91,13 @@ def test_vertex_visibility_roughly_matches_ray_casting(mesh) -> None:
     name, verts, faces = mesh
     visible, _ = visibility_and_truth(name, verts, faces)
     assert 0.3 < visible.mean() < 0.8
+
+
+def test_closed_option_gives_the_same_visibility(mesh) -> None:
+    """On closed meshes skipping back faces as occluders changes nothing."""
+    name, verts, faces = mesh
+    ndc, _ = projected(verts, 4, generator=torch.Generator().manual_seed(30 + MESHES.index(name)))
+    for size in (32, 96):
+        assert torch.equal(
+            vertex_visibility(ndc, faces, size, closed=True), vertex_visibility(ndc, faces, size)
+        )

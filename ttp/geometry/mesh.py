@@ -22,6 +22,7 @@ __all__ = [
     "LoopSubdivision",
     "face_areas",
     "face_normals",
+    "is_closed",
     "keypoint_matrix",
     "load_keypoints",
     "load_mesh",
@@ -106,6 +107,37 @@ def normalize_verts(verts: torch.Tensor) -> torch.Tensor:
     centred = verts - verts.mean(-2, keepdim=True)
     radius = safe_norm((centred * centred).sum(-1).mean(-1, keepdim=True))[..., None]
     return centred / torch.where(radius > 0, radius, torch.ones_like(radius))
+
+
+def is_closed(faces: torch.Tensor) -> bool:
+    """Whether a triangle mesh is closed and consistently oriented (watertight).
+
+    True when every directed edge ``(i, j)`` of a face occurs exactly once and its reverse
+    ``(j, i)`` occurs too: each edge borders two faces that traverse it in opposite directions.
+    Such a mesh bounds a solid, so a line of sight enters it through a face turned towards the
+    viewer before meeting anything behind (what ``vertex_visibility(..., closed=True)`` uses).
+
+    Args:
+        faces: (F, 3) int64 faces.
+
+    Returns:
+        A Python bool; ``False`` for an empty mesh.
+
+    Example:
+        >>> tetrahedron = torch.tensor([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
+        >>> is_closed(tetrahedron), is_closed(tetrahedron[:3])
+        (True, False)
+    """
+    check_faces(faces)
+    if faces.numel() == 0:
+        return False
+    directed = torch.stack((faces, faces.roll(-1, dims=1)), dim=-1).reshape(-1, 2)
+    base = int(faces.max()) + 1
+    forward = directed[:, 0] * base + directed[:, 1]
+    backward = directed[:, 1] * base + directed[:, 0]
+    if torch.unique(forward).numel() != forward.numel():
+        return False
+    return bool(torch.isin(backward, forward).all())
 
 
 def mesh_edges(faces: torch.Tensor) -> torch.Tensor:

@@ -86,33 +86,46 @@ class Candidates(NamedTuple):
 
 
 def _pixel_range(
-    lo: torch.Tensor, hi: torch.Tensor, length: int
+    lo: torch.Tensor, hi: torch.Tensor, length: int, squares: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """First and last pixel index whose centre lies in ``[lo, hi]`` (NDC), clamped to the image."""
-    # centre j is at (2j + 1) / length - 1, so j = ((x + 1) length - 1) / 2
-    first = torch.ceil(((lo + 1) * length - 1) / 2).clamp(0, length)
-    last = torch.floor(((hi + 1) * length - 1) / 2).clamp(-1, length - 1)
+    """First and last pixel index whose centre (or, with ``squares``, whose square) meets
+    ``[lo, hi]`` (NDC), clamped to the image."""
+    if squares:
+        # square j spans [2j / length - 1, 2(j + 1) / length - 1]
+        first = torch.floor((lo + 1) * length / 2).clamp(0, length)
+        last = torch.floor((hi + 1) * length / 2).clamp(-1, length - 1)
+    else:
+        # centre j is at (2j + 1) / length - 1, so j = ((x + 1) length - 1) / 2
+        first = torch.ceil(((lo + 1) * length - 1) / 2).clamp(0, length)
+        last = torch.floor(((hi + 1) * length - 1) / 2).clamp(-1, length - 1)
     return first.long(), last.long()
 
 
 def bbox_candidates(
-    corners: torch.Tensor, keep: torch.Tensor, height: int, width: int, margin: float = 0.0
+    corners: torch.Tensor,
+    keep: torch.Tensor,
+    height: int,
+    width: int,
+    margin: float = 0.0,
+    squares: bool = False,
 ) -> Candidates:
-    """Every (face, pixel) pair with the pixel centre inside the face's bounding box +- margin.
+    """Every (face, pixel) pair with the pixel centre inside the face's bounding box +- margin
+    (with ``squares``: every pixel whose square meets the box).
 
     Args:
         corners: (B, F, 3, 3) face corners (read without gradients).
         keep: (B, F) bool, the faces to consider (finite, not culled, not degenerate).
         height, width: image size.
         margin: NDC distance by which each bounding box grows on every side.
+        squares: pair a face with the pixels whose squares, not centres, its box meets.
     """
     with torch.no_grad():
         batch, num_faces = corners.shape[:2]
         xy = corners[..., :2].detach()
         lo = xy.amin(dim=2) - margin  # (B, F, 2)
         hi = xy.amax(dim=2) + margin
-        x0, x1 = _pixel_range(lo[..., 0], hi[..., 0], width)
-        y0, y1 = _pixel_range(lo[..., 1], hi[..., 1], height)
+        x0, x1 = _pixel_range(lo[..., 0], hi[..., 0], width, squares)
+        y0, y1 = _pixel_range(lo[..., 1], hi[..., 1], height, squares)
         nx = (x1 - x0 + 1).clamp(min=0)
         ny = (y1 - y0 + 1).clamp(min=0)
         count = torch.where(keep, nx * ny, torch.zeros_like(nx)).reshape(-1)

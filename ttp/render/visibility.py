@@ -7,7 +7,6 @@ import torch
 from ._candidates import (
     bbox_candidates,
     check_mesh_batch,
-    edge_functions,
     face_corners,
     image_hw,
     renderable_faces,
@@ -22,6 +21,7 @@ def vertex_visibility(
     image_size: int | tuple[int, int],
     *,
     depth_tolerance: float | None = None,
+    closed: bool = False,
 ) -> torch.Tensor:
     r"""Visibility of every vertex: no other surface in front of it at its own image position.
 
@@ -35,8 +35,8 @@ def vertex_visibility(
     faces around the vertex are left out because they only touch the line of sight at the
     vertex. Vertices projecting outside the image are not visible.
 
-    The test reuses the rasteriser's binning: each face lists the pixels its bounding box
-    overlaps, each pixel the vertices inside it, and only those (face, vertex) pairs are
+    The test reuses the rasteriser's binning: each face lists the pixel squares its bounding
+    box meets, each pixel the vertices inside it, and only those (face, vertex) pairs are
     tested, so ``image_size`` sets the bins (and the image bounds), not the accuracy.
 
     Args:
@@ -45,6 +45,10 @@ def vertex_visibility(
         image_size: ``S`` or ``(H, W)``: the image whose bounds count as visible.
         depth_tolerance: :math:`\tau`, in NDC depth units; ``None`` for a thousandth of a
             pixel width, :math:`10^{-3} \cdot 2 / \min(H, W)`.
+        closed: the meshes are closed (watertight, outward faces): only faces facing the
+            camera can occlude, since a line of sight enters the solid through one before it
+            meets anything behind, so back faces are skipped (about half the work, the same
+            answer).
 
     Returns:
         (B, N) bool.
@@ -70,11 +74,16 @@ def vertex_visibility(
     elif not depth_tolerance >= 0:
         raise ValueError(f"depth_tolerance: expected a non-negative number, got {depth_tolerance}")
     with torch.no_grad():
-        return _visible(verts.detach(), faces, height, width, depth_tolerance)
+        return _visible(verts.detach(), faces, height, width, depth_tolerance, closed)
 
 
 def _visible(
-    verts: torch.Tensor, faces: torch.Tensor, height: int, width: int, tolerance: float
+    verts: torch.Tensor,
+    faces: torch.Tensor,
+    height: int,
+    width: int,
+    tolerance: float,
+    closed: bool,
 ) -> torch.Tensor:
     batch, num_verts = verts.shape[:2]
     num_faces = faces.shape[0]
@@ -96,31 +105,30 @@ def _visible(
     per_pixel = torch.bincount(pixel, minlength=batch * height * width)
     first = torch.cumsum(per_pixel, 0) - per_pixel
 
-    # (face, pixel) pairs, boxes grown by a pixel so that a vertex anywhere in a pixel's square
-    # meets every face whose box reaches it, then (face, vertex) pairs
+    # (face, pixel) pairs for every pixel square a face's box meets, then (face, vertex) pairs
     corners = face_corners(verts, faces)
-    area2, keep = renderable_faces(corners, cull_backfaces=False)
-    cand = bbox_candidates(corners, keep, height, width, margin=2 / min(height, width))
+    area2, keep = renderable_faces(corners, cull_backfaces=closed)
+    cand = bbox_candidates(corners, keep, height, width, squares=True)
     count = per_pixel[cand.pixel]
     face = torch.repeat_interleave(cand.face, count)
-    start = torch.repeat_interleave(first[cand.pixel], count)
-    offset = torch.arange(face.numel(), device=face.device) - torch.repeat_interleave(
-        torch.cumsum(count, 0) - count, count
-    )
-    vertex = vertex[start + offset]
+    start = torch.repeat_interleave(first[cand.pixel] - (torch.cumsum(count, 0) - count), count)
+    vertex = vertex[start + torch.arange(face.numel(), device=face.device)]
 
-    local_vertex = vertex % num_verts
-    local_face = face % num_faces
-    incident = (faces[local_face] == local_vertex[:, None]).any(-1)
-    face, vertex = face[~incident], vertex[~incident]
-    fc = corners.reshape(batch * num_faces, 3, 3)[face]
-    point = verts.reshape(batch * num_verts, 3)[vertex]
-    w0, w1, w2 = edge_functions(fc[..., :2], point[:, 0], point[:, 1])
-    a2 = area2.reshape(-1)[face]
+    fc = corners.reshape(batch * num_faces, 9).index_select(0, face)
+    point = verts.reshape(batch * num_verts, 3).index_select(0, vertex)
+    px, py, pz = point.unbind(-1)
+    ax, ay, az = fc[:, 0] - px, fc[:, 1] - py, fc[:, 2]
+    bx, by, bz = fc[:, 3] - px, fc[:, 4] - py, fc[:, 5]
+    cx, cy, cz = fc[:, 6] - px, fc[:, 7] - py, fc[:, 8]
+    w0, w1, w2 = bx * cy - by * cx, cx * ay - cy * ax, ax * by - ay * bx
+    a2 = area2.reshape(-1).index_select(0, face)
     sign = torch.sign(a2)
     covers = (w0 * sign >= 0) & (w1 * sign >= 0) & (w2 * sign >= 0)
-    depth = (w0 * fc[:, 0, 2] + w1 * fc[:, 1, 2] + w2 * fc[:, 2, 2]) / a2
-    occluded = covers & (depth < point[:, 2] - tolerance)
+    depth = (w0 * az + w1 * bz + w2 * cz) / a2
+    occluded = covers & (depth < pz - tolerance)
+    face, vertex = face[occluded], vertex[occluded]
+    # a face with the vertex as a corner meets the line of sight only at the vertex itself
+    incident = (faces[face % num_faces] == (vertex % num_verts)[:, None]).any(-1)
     hidden = torch.zeros(batch * num_verts, dtype=torch.bool, device=verts.device)
-    hidden[vertex[occluded]] = True
+    hidden[vertex[~incident]] = True
     return inside & ~hidden.reshape(batch, num_verts)
