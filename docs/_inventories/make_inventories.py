@@ -120,6 +120,9 @@ TORCH = [
     ("torch.nn.functional.binary_cross_entropy", "py:function", "generated/$.html#$"),
     ("torch.sparse_coo_tensor", "py:function", "generated/$.html#$"),
     ("torch.utils.data.Dataset", "py:class", "data.html#$"),
+    ("torch.utils.data.DistributedSampler", "py:class", "data.html#$"),
+    ("torch.nn.parallel.DistributedDataParallel", "py:class", "generated/$.html#$"),
+    ("torch.nn.SyncBatchNorm", "py:class", "generated/$.html#$"),
     # Dataset is defined in torch.utils.data.dataset, the name of autodoc's "Bases:" line
     ("torch.utils.data.dataset.Dataset", "py:class", "data.html#torch.utils.data.Dataset"),
 ]

@@ -105,7 +105,7 @@ def test_distance_field_matches_brute_force(size, dtype, device, generator):
     assert not field.requires_grad
     for b in range(3):
         ref = brute_force_field(as_np(masks[b]))
-        # OpenCV computes in float32
+        # float32 inputs give float32 fields
         np.testing.assert_allclose(as_np(field[b]), ref, rtol=1e-6, atol=1e-7)
 
 

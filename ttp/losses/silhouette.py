@@ -59,9 +59,12 @@ def silhouette_distance_field(mask: torch.Tensor, *, threshold: float = 0.5) -> 
     .. math::
         D(p) = \frac{2}{W} \min_{q:\, m(q) \ge \text{threshold}} \|p - q\|_{\text{pixels}}
 
-    computed by OpenCV's exact Euclidean distance transform (``cv2.distanceTransform`` with
-    ``DIST_L2`` and ``DIST_MASK_PRECISE``), one image at a time on the CPU, in float32, then
-    returned in ``mask``'s dtype and device. :math:`D = 0` on the object. It is the input of
+    computed by SciPy's exact Euclidean distance transform
+    (``scipy.ndimage.distance_transform_edt``), one image at a time on the CPU, in float64,
+    then returned in ``mask``'s dtype and device. OpenCV's ``distanceTransform`` with
+    ``DIST_MASK_PRECISE`` is as exact but not repeatable: it returns values one float32 ulp
+    apart from one call to the next on the same mask, enough to make a resumed training run
+    drift from an uninterrupted one. :math:`D = 0` on the object. It is the input of
     :func:`chamfer_consistency_loss`: compute it once per mask (with the data, not in the
     training step). It is not differentiable, and need not be: masks are data.
 
@@ -82,16 +85,15 @@ def silhouette_distance_field(mask: torch.Tensor, *, threshold: float = 0.5) -> 
         >>> silhouette_distance_field(mask)[0, 0]
         tensor([0.7071, 0.5000, 0.5000, 0.7071])
     """
-    import cv2
+    from scipy.ndimage import distance_transform_edt
 
     check_tensor(mask, "mask", ("B", "H", "W"))
     _, _, width = mask.shape
     inside = (mask.detach() >= threshold).cpu().numpy()
-    field = np.zeros(inside.shape, dtype=np.float32)
+    field = np.zeros(inside.shape, dtype=np.float64)
     for b in range(inside.shape[0]):
         if inside[b].any():
-            outside = np.ascontiguousarray(~inside[b], dtype=np.uint8)
-            field[b] = cv2.distanceTransform(outside, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            field[b] = distance_transform_edt(~inside[b])
     return torch.from_numpy(field).to(device=mask.device, dtype=mask.dtype) * (2.0 / width)
 
 

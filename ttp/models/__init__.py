@@ -1,5 +1,78 @@
-"""Encoders, the TTP reconstructor, baselines and trainers (may import every library layer).
-Filled by the reconstructor issue.
+"""Models built on the library's layers (may import every layer below them).
+
+- :class:`TTP`: the To The Point reconstructor (regressed points and visibilities, the pose
+  and deformation solve inside the forward) and :class:`CMRBaseline`, the camera-and-shape
+  regression it is compared with; both return a :class:`Reconstruction`.
+- :class:`Trainer` with :class:`TrainConfig` and :class:`LossWeights`: the paper's two-stage
+  training, exact resumption, and DistributedDataParallel under ``torchrun``;
+  :func:`evaluate` gives the test metrics.
+- :class:`ResNet18Encoder`: the image encoder.
+
+- :class:`DeformableShapeModel`: a template and a deformation basis whose weak-perspective
+  cameras and coefficients are solved per image by :class:`~ttp.solvers.PoseDeformSolver`.
+- :func:`fit_shape_model`: learns such a model from 2D tracks or keypoints (NR-SfM, category
+  keypoint models) by gradient descent through the solve, from :func:`rigid_factorization`.
+- :func:`object_frame_shapes`, :func:`camera_frame_shapes`: the reconstruction of a solve.
+
+Example:
+    >>> import torch
+    >>> from ttp.models import DeformableShapeModel
+    >>> model = DeformableShapeModel(torch.randn(10, 3), torch.randn(2, 10, 3))
+    >>> model.solve(torch.rand(4, 10, 2)).coefficients.shape
+    torch.Size([4, 2])
 """
 
-__all__: list[str] = []
+from .cmr import CMRBaseline
+from .encoder import ResNet18Encoder
+from .evaluation import METRICS, evaluate
+from .objective import EquivarianceWarps, LossWeights, TrainingObjective, random_affine_matrices
+from .reconstruction import (
+    MeshReconstructor,
+    Reconstruction,
+    Renders,
+    canonical_view,
+    render_reconstruction,
+    silhouette_sigma,
+    visible_vertices,
+)
+from .shape_model import (
+    DeformableShapeModel,
+    FitHistory,
+    RigidFactorization,
+    camera_frame_shapes,
+    fit_shape_model,
+    object_frame_shapes,
+    rigid_factorization,
+)
+from .trainer import TrainConfig, Trainer, TrainResult, seed_everything
+from .ttp_model import TTP
+
+__all__ = [
+    "METRICS",
+    "TTP",
+    "CMRBaseline",
+    "DeformableShapeModel",
+    "EquivarianceWarps",
+    "FitHistory",
+    "LossWeights",
+    "MeshReconstructor",
+    "Reconstruction",
+    "Renders",
+    "ResNet18Encoder",
+    "RigidFactorization",
+    "TrainConfig",
+    "TrainResult",
+    "Trainer",
+    "TrainingObjective",
+    "camera_frame_shapes",
+    "canonical_view",
+    "evaluate",
+    "fit_shape_model",
+    "object_frame_shapes",
+    "random_affine_matrices",
+    "render_reconstruction",
+    "rigid_factorization",
+    "seed_everything",
+    "silhouette_sigma",
+    "visible_vertices",
+]

@@ -1,0 +1,78 @@
+"""Tests for ``ttp.models.encoder`` (ResNet-18 to a 4 x 4 x 256 map).
+
+References: torchvision's ``resnet18`` parameter names (spelled out here: torchvision is not
+installed), and ImageNet normalisation applied by hand.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ttp.geometry import ShapeError
+from ttp.models.encoder import ResNet18Encoder
+
+#: torchvision resnet18's trunk parameter names per block (layer1.0 ... layer4.1)
+_BLOCK = ("conv1.weight", "bn1.weight", "bn1.bias", "conv2.weight", "bn2.weight", "bn2.bias")
+
+
+@pytest.mark.parametrize("size", [32, 64, 100])
+def test_output_shape(size: int) -> None:
+    torch.manual_seed(0)
+    encoder = ResNet18Encoder(width=4)
+    assert encoder(torch.rand(2, 3, size, size)).shape == (2, 256, 4, 4)
+
+
+def test_options_and_dtype() -> None:
+    torch.manual_seed(0)
+    encoder = ResNet18Encoder(out_channels=8, width=4, output_size=2).double()
+    out = encoder(torch.rand(2, 3, 32, 32, dtype=torch.float64))
+    assert out.shape == (2, 8, 2, 2) and out.dtype == torch.float64
+    assert encoder.out_channels == 8 and encoder.output_size == 2
+
+
+def test_torchvision_parameter_names() -> None:
+    names = set(ResNet18Encoder(width=4).trunk.state_dict())
+    assert {"conv1.weight", "bn1.weight", "bn1.running_mean"} <= names
+    for layer in range(1, 5):
+        for block in range(2):
+            assert {f"layer{layer}.{block}.{p}" for p in _BLOCK} <= names
+    assert "layer2.0.downsample.0.weight" in names and "layer1.0.downsample.0.weight" not in names
+
+
+def test_load_trunk_round_trip(tmp_path) -> None:
+    torch.manual_seed(0)
+    source = ResNet18Encoder(width=64)
+    state = dict(source.trunk.state_dict())
+    state["fc.weight"] = torch.zeros(1000, 512)  # torchvision's head, ignored
+    path = tmp_path / "resnet18.pth"
+    torch.save(state, path)
+    torch.manual_seed(1)
+    target = ResNet18Encoder(pretrained=path)
+    for key, value in source.trunk.state_dict().items():
+        assert torch.equal(target.trunk.state_dict()[key], value), key
+
+
+def test_normalisation_is_inside() -> None:
+    torch.manual_seed(0)
+    encoder = ResNet18Encoder(width=4).eval()
+    image = torch.rand(1, 3, 32, 32)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    x = (image - mean) / std
+    for name in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"):
+        x = encoder.trunk[name](x)
+    torch.testing.assert_close(encoder(image), encoder.reduce(x))
+
+
+def test_errors(tmp_path) -> None:
+    with pytest.raises(ValueError, match="width"):
+        ResNet18Encoder(width=0)
+    with pytest.raises(ValueError, match="pretrained: weights need width=64"):
+        ResNet18Encoder(width=16, pretrained=tmp_path / "x.pth")
+    bad = tmp_path / "bad.pth"
+    torch.save({"conv1.weight": torch.zeros(64, 3, 7, 7)}, bad)
+    with pytest.raises(ValueError, match="is not a resnet18 state dict"):
+        ResNet18Encoder(pretrained=bad)
+    with pytest.raises(ShapeError, match="image"):
+        ResNet18Encoder(width=4)(torch.rand(2, 1, 32, 32))

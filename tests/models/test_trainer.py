@@ -1,0 +1,357 @@
+"""Tests for ``ttp.models.trainer``, ``ttp.models.objective`` and ``ttp.models.evaluation``.
+
+References: an uninterrupted run for the resumed one (tensors compared exactly); the loss
+functions of ``ttp.losses`` called directly for the objective's terms; warped images for the
+equivariance matrices; ``ttp.metrics`` for the evaluation.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+import torch
+from model_builders import keypoint_matrix, tiny_dataset, tiny_model
+
+from ttp.losses import warp_affine_ndc
+from ttp.metrics import aligned_vertex_error, rotation_error
+from ttp.models._runtime import atomic_save, rng_state, seed_everything, set_rng_state
+from ttp.models.evaluation import METRICS, evaluate
+from ttp.models.objective import (
+    EquivarianceWarps,
+    LossWeights,
+    TrainingObjective,
+    _flip_keypoints,
+    random_affine_matrices,
+)
+from ttp.models.trainer import TrainConfig, Trainer
+from ttp.solvers import PoseDeformSolver
+
+KP_FLIP = torch.tensor([1, 0, 2, 4, 3])
+
+
+@pytest.fixture(scope="module")
+def data():
+    return tiny_dataset(8, 16, seed=0)
+
+
+def _config(**changes) -> TrainConfig:
+    base = TrainConfig(
+        steps=4, rigid_steps=2, batch_size=4, progress=False, log_every=1, checkpoint_every=2
+    )
+    return base.replace(**changes)
+
+
+def _trainer(data, config, tmp_path=None, kind="ttp", **kwargs) -> Trainer:
+    model = tiny_model(kind, seed=0)
+    return Trainer(
+        model,
+        data,
+        config,
+        output_dir=tmp_path,
+        keypoint_matrix=keypoint_matrix(),
+        keypoint_flip=KP_FLIP,
+        **kwargs,
+    )
+
+
+def _rows(path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ------------------------------------------------------------------ configuration
+
+
+def test_config_and_weights_validation() -> None:
+    with pytest.raises(ValueError, match="steps"):
+        TrainConfig(steps=0)
+    with pytest.raises(ValueError, match="rigid_steps"):
+        TrainConfig(rigid_steps=-1)
+    with pytest.raises(ValueError, match="lr"):
+        TrainConfig(lr=0.0)
+    with pytest.raises(ValueError, match="batchnorm: expected one of 'local', 'sync', 'frozen'"):
+        TrainConfig(batchnorm="none")
+    with pytest.raises(TypeError, match="weights"):
+        TrainConfig(weights={"mask": 1.0})
+    with pytest.raises(ValueError, match="mask: expected a non-negative weight"):
+        LossWeights(mask=-1.0)
+    with pytest.raises(ValueError, match="scale"):
+        EquivarianceWarps(scale=(1.2, 0.7))
+    assert LossWeights.without_keypoints(mask=1.0).as_dict()["mask"] == 1.0
+    assert TrainConfig().as_dict()["weights"]["keypoints"] == LossWeights().keypoints
+
+
+def test_quick_config_and_stage_weights() -> None:
+    quick = TrainConfig.quick(keypoints=False, steps=10)
+    assert quick.steps == 10 and quick.batch_size == 16 and quick.render_size == 32
+    assert quick.weights.texture == 0 and quick.weights.keypoints == 0
+    assert TrainConfig.quick().weights.keypoints == 5.0
+    rigid = LossWeights(texture=0.0)
+    config = TrainConfig(rigid_steps=2, rigid_weights=rigid)
+    assert config.stage_weights(1) is rigid and config.stage_weights(2) is config.weights
+    plain = TrainConfig(rigid_steps=2)
+    assert plain.stage_weights(0) is plain.weights
+    with pytest.raises(TypeError, match="rigid_weights"):
+        TrainConfig(rigid_weights={"mask": 1.0})
+
+
+def test_trainer_argument_errors(data) -> None:
+    with pytest.raises(ValueError, match="dataset: expected at least batch_size=16"):
+        _trainer(data, _config(batch_size=16))
+    with pytest.raises(TypeError, match="model"):
+        Trainer(torch.nn.Linear(1, 1), data, _config())
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="batchnorm: 'sync'"):
+            _trainer(data, _config(batchnorm="sync"))
+
+
+# ------------------------------------------------------------------ objective
+
+
+def test_distance_field_is_repeatable(data) -> None:
+    """Exact resumption needs the masks' distance fields bit-identical from call to call."""
+    from ttp.losses import silhouette_distance_field
+
+    mask = data.batch(list(range(8)))["mask"]
+    field = silhouette_distance_field(mask)
+    assert all(torch.equal(field, silhouette_distance_field(mask)) for _ in range(3))
+
+
+def test_random_affine_matrices_move_content_as_warp_affine_ndc() -> None:
+    A = random_affine_matrices(3, 16, 16, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(A[:, 2], torch.tensor([[0.0, 0.0, 1.0]] * 3))
+    det = torch.linalg.det(A[:, :2, :2])
+    assert ((det > 0.7**2 - 1e-6) & (det < 1.2**2 + 1e-6)).all()
+    identity = random_affine_matrices(
+        2, 16, 16, warps=EquivarianceWarps(scale=(1.0, 1.0), degrees=0.0, translate=0.0)
+    )
+    torch.testing.assert_close(identity, torch.eye(3).expand(2, 3, 3))
+    # a bright blob: its centre of mass moves by A
+    y, x = torch.meshgrid(torch.linspace(-1, 1, 64), torch.linspace(-1, 1, 64), indexing="ij")
+    blob = torch.exp(-((x - 0.2) ** 2 + (y + 0.1) ** 2) / 0.01)[None, None].expand(3, 1, 64, 64)
+    small = EquivarianceWarps(scale=(0.9, 1.1), degrees=30.0, translate=0.05)
+    A = random_affine_matrices(3, 64, 64, warps=small, generator=torch.Generator().manual_seed(1))
+    warped = warp_affine_ndc(blob, A)[:, 0]
+    centre = torch.stack(((warped * x).sum((1, 2)), (warped * y).sum((1, 2))), -1)
+    centre = centre / warped.sum((1, 2))[:, None]
+    expected = A[:, :2, :2] @ torch.tensor([0.2, -0.1]) + A[:, :2, 2]
+    torch.testing.assert_close(centre, expected, atol=0.02, rtol=0)
+
+
+def test_flip_keypoints() -> None:
+    kp = torch.tensor([[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6], [0.7, 0.8], [0.9, 1.0]]])
+    vis = torch.tensor([[1.0, 0.0, 1.0, 1.0, 0.0]])
+    flipped, fvis = _flip_keypoints(kp, vis, KP_FLIP)
+    torch.testing.assert_close(flipped[0, 0], torch.tensor([-0.3, 0.4]))
+    torch.testing.assert_close(flipped[0, 3], torch.tensor([-0.9, 1.0]))
+    torch.testing.assert_close(fvis, torch.tensor([[0.0, 1.0, 1.0, 0.0, 1.0]]))
+
+
+def test_objective_terms_and_total(data) -> None:
+    model = tiny_model("ttp")
+    batch = data.batch([0, 1, 2])
+    objective = TrainingObjective(
+        model, LossWeights(), keypoint_matrix=keypoint_matrix(), keypoint_flip=KP_FLIP
+    )
+    warps = random_affine_matrices(6, 16, 16, generator=torch.Generator().manual_seed(0))
+    total, terms = objective(batch, deform=True, warps=warps)
+    expected = set(LossWeights().as_dict()) - {"texture_ssim"}
+    assert set(terms) == expected | {"converged"}
+    w = LossWeights()
+    weighted = sum(getattr(w, k) * v for k, v in terms.items() if k != "converged")
+    torch.testing.assert_close(total, weighted)
+    _, rigid = objective(batch, deform=False, warps=warps)
+    assert "deformation" not in rigid and "basis_arap" not in rigid and "arap" in rigid
+    none = TrainingObjective(model, LossWeights.without_keypoints(camera_flip=0.0, texture=0.0))
+    _, terms = none(batch, warps=warps[:3])
+    assert {"keypoints", "camera_flip", "texture"}.isdisjoint(terms)
+
+
+def test_objective_terms_match_the_losses(data) -> None:
+    from ttp.losses import chamfer_consistency_loss, cycle_loss, mask_loss
+    from ttp.losses import silhouette_distance_field as field
+
+    model = tiny_model("ttp")
+    batch = data.batch([0, 1])
+    only = {k: 0.0 for k in LossWeights().as_dict()}
+    weights = LossWeights(**{**only, "mask": 1.0, "cycle": 1.0, "chamfer_consistency": 1.0})
+    _, terms = TrainingObjective(model, weights, cull_backfaces=False)(batch)
+    out = model(batch["image"])
+    sil = model.render(out, size=16, texture=False, mirrored=False).silhouette
+    torch.testing.assert_close(terms["mask"], mask_loss(sil, batch["mask"]))
+    torch.testing.assert_close(terms["cycle"], cycle_loss(out.points2d, out.projected))
+    torch.testing.assert_close(
+        terms["chamfer_consistency"],
+        chamfer_consistency_loss(out.points2d, field(batch["mask"])),
+    )
+
+
+def test_objective_for_cmr_and_errors(data) -> None:
+    model = tiny_model("cmr")
+    batch = data.batch([0, 1])
+    objective = TrainingObjective(
+        model, LossWeights(), keypoint_matrix=keypoint_matrix(), keypoint_flip=KP_FLIP
+    )
+    total, terms = objective(batch)
+    assert "cycle" not in terms and "visibility" not in terms and "keypoints" in terms
+    total.backward()
+    assert model.quaternion_head.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="keypoint_matrix"):
+        TrainingObjective(model, LossWeights())(batch)
+    with pytest.raises(ValueError, match="keypoint_flip"):
+        TrainingObjective(model, LossWeights(), keypoint_matrix=keypoint_matrix())(batch)
+    with pytest.raises(TypeError, match="model"):
+        TrainingObjective(torch.nn.Linear(1, 1))
+
+
+# ------------------------------------------------------------------ training, logs, resume
+
+
+def test_fit_stages_logs_and_checkpoint(data, tmp_path) -> None:
+    trainer = _trainer(data, _config(), tmp_path)
+    basis = trainer.model.basis.detach().clone()
+    head = trainer.model.head.weight.detach().clone()
+    trainer.fit(until=2)
+    assert torch.equal(trainer.model.basis, basis)  # the rigid stage leaves the basis alone
+    assert not torch.equal(trainer.model.head.weight, head)
+    result = trainer.fit()
+    assert result.step == 4 and not torch.equal(trainer.model.basis, basis)
+    rows = _rows(tmp_path / "log.csv")
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    assert [int(r["stage"]) for r in rows] == [1, 1, 2, 2]
+    assert rows[0]["deformation"] == "" and float(rows[-1]["deformation"]) >= 0
+    assert all(math.isfinite(float(r["total"])) for r in rows)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["step"] == 4 and summary["model"] == "TTP"
+    assert summary["final"]["total"] == pytest.approx(float(rows[-1]["total"]))
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 4 and state["sampler"] == {"epoch": 2, "batch": 0}
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp files
+    again = _trainer(data, _config(), tmp_path).fit()  # a finished run: nothing to do
+    assert again.step == 4 and again.resumed_from == 4
+    assert again.losses["total"] == pytest.approx(float(rows[-1]["total"]))
+
+
+class _Crash(Exception):
+    pass
+
+
+class _CrashingData:
+    """The dataset, raising on the ``crash_at``-th batch it loads (a kill mid-run)."""
+
+    def __init__(self, data, crash_at: int) -> None:
+        self.data, self.crash_at, self.loads = data, crash_at, 0
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def batch(self, indices):
+        self.loads += 1
+        if self.loads == self.crash_at:
+            raise _Crash
+        return self.data.batch(indices)
+
+
+@pytest.mark.parametrize("kind", ["ttp", "cmr"])
+def test_killed_run_resumes_exactly(data, tmp_path, kind: str) -> None:
+    config = _config(steps=5, rigid_steps=2, checkpoint_every=2)
+    reference = _trainer(data, config, tmp_path / "ref", kind)
+    reference.fit()
+    crashing = _trainer(_CrashingData(data, crash_at=4), config, tmp_path / "run", kind)
+    with pytest.raises(_Crash):
+        crashing.fit()  # logged steps 1-3, checkpointed step 2, killed loading step 4
+    assert len(_rows(tmp_path / "run" / "log.csv")) == 3
+    resumed = _trainer(data, config, tmp_path / "run", kind)
+    result = resumed.fit()
+    assert result.resumed_from == 2 and result.step == 5
+    for (name, a), b in zip(
+        reference.model.state_dict().items(), resumed.model.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b), name
+    opt_a, opt_b = reference.optimizer.state_dict(), resumed.optimizer.state_dict()
+    for key, state in opt_a["state"].items():
+        for name, value in state.items():
+            assert torch.equal(value, opt_b["state"][key][name]), (key, name)
+    ref_rows, rows = _rows(tmp_path / "ref" / "log.csv"), _rows(tmp_path / "run" / "log.csv")
+    assert [r["step"] for r in rows] == ["1", "2", "3", "4", "5"]
+    for a, b in zip(ref_rows, rows, strict=True):
+        a.pop("seconds"), b.pop("seconds")
+        assert a == b
+
+
+def test_rigid_weights_apply_to_the_first_stage(data, tmp_path) -> None:
+    rigid = LossWeights(texture=0.0, camera_flip=0.0)
+    _trainer(data, _config(rigid_weights=rigid), tmp_path).fit()
+    rows = _rows(tmp_path / "log.csv")
+    assert [r["texture"] == "" for r in rows] == [True, True, False, False]
+    assert [r["camera_flip"] == "" for r in rows] == [True, True, False, False]
+
+
+def test_resume_refuses_another_config(data, tmp_path) -> None:
+    _trainer(data, _config(steps=2), tmp_path).fit()
+    with pytest.raises(ValueError, match=r"config: .* other settings: \['lr'\]"):
+        _trainer(data, _config(steps=2, lr=0.5), tmp_path).fit()
+    assert _trainer(data, _config(steps=2, log_every=2), tmp_path).fit().resumed_from == 2
+
+
+def test_batches_cover_each_epoch_once(data) -> None:
+    trainer = _trainer(data, _config())
+    epoch0 = trainer.batch_indices(0) + trainer.batch_indices(1)
+    assert sorted(epoch0) == list(range(8))
+    assert trainer.batch_indices(2) != trainer.batch_indices(0)  # reshuffled per epoch
+    assert trainer.batch_indices(3) == _trainer(data, _config()).batch_indices(3)
+
+
+def test_batchnorm_frozen_keeps_running_statistics(data) -> None:
+    trainer = _trainer(data, _config(steps=1, batchnorm="frozen"))
+    mean = trainer.model.encoder.trunk.bn1.running_mean.clone()
+    trainer.fit()
+    assert torch.equal(trainer.model.encoder.trunk.bn1.running_mean, mean)
+
+
+def test_runtime_helpers(tmp_path) -> None:
+    seed_everything(3)
+    state = rng_state()
+    a = torch.rand(2)
+    set_rng_state(state)
+    assert torch.equal(torch.rand(2), a)
+    path = tmp_path / "x.pt"
+    atomic_save({"a": torch.ones(1)}, path)
+    atomic_save({"a": torch.zeros(1)}, path)
+    assert torch.load(path, weights_only=True)["a"].item() == 0.0
+    assert [p.name for p in tmp_path.iterdir()] == ["x.pt"]
+    with pytest.raises(ValueError, match="seed"):
+        seed_everything(-1)
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+def test_evaluate_metrics_against_the_metrics(data) -> None:
+    model = tiny_model("ttp").eval()
+    result = evaluate(model, data, keypoint_matrix=keypoint_matrix(), batch_size=3)
+    assert tuple(result) == METRICS
+    batch = data.batch(list(range(8)))
+    with torch.no_grad():
+        out = model(batch["image"])
+    expected_rot = rotation_error(out.camera.rotation, batch["rotation"]).mean()
+    assert result["rotation_error_deg"] == pytest.approx(float(expected_rot), rel=1e-5)
+    expected_v = aligned_vertex_error(out.vertices, batch["vertices"], 1.0).mean()
+    assert result["vertex_error"] == pytest.approx(float(expected_v), rel=1e-4)
+    assert 0 <= result["mask_iou"] <= 1 and 0 <= result["pck_0.1"] <= result["pck_0.15"] <= 1
+    assert model.training is False
+
+
+def test_evaluate_solver_swap_and_missing_ground_truth(data) -> None:
+    model = tiny_model("ttp")
+    solver = model.solver
+    one = evaluate(model, data, solver=PoseDeformSolver(method="alternate", n_iters=1))
+    assert model.solver is solver and model.training
+    assert set(one) == {"mask_iou", "rotation_error_deg", "vertex_error"}
+    images_only = [{"image": s["image"], "mask": s["mask"]} for s in (data[i] for i in range(4))]
+    assert set(evaluate(model, images_only)) == {"mask_iou"}
+    with pytest.raises(ValueError, match="solver: CMRBaseline has no solver"):
+        evaluate(tiny_model("cmr"), data, solver=solver)

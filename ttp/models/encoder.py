@@ -1,0 +1,132 @@
+"""The image encoder: ResNet-18 to a 4 x 4 x 256 feature map (CMR's and TTP's)."""
+
+from __future__ import annotations
+
+import os
+
+import torch
+from torch import nn
+
+from ttp.geometry.validation import check_tensor
+
+__all__ = ["ResNet18Encoder"]
+
+
+class _BasicBlock(nn.Module):
+    """torchvision's ``BasicBlock`` (same parameter names, so state dicts load either way)."""
+
+    def __init__(self, inplanes: int, planes: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = None
+        if stride != 1 or inplanes != planes:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(inplanes, planes, 1, stride, bias=False), nn.BatchNorm2d(planes)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        return self.relu(self.bn2(self.conv2(out)) + identity)
+
+
+def _resnet18_trunk(width: int) -> nn.ModuleDict:
+    """conv1 ... layer4 of ResNet-18 with base width ``width`` (64 is the standard network)."""
+    widths = [width, 2 * width, 4 * width, 8 * width]
+    trunk = nn.ModuleDict(
+        {
+            "conv1": nn.Conv2d(3, width, 7, 2, 3, bias=False),
+            "bn1": nn.BatchNorm2d(width),
+            "relu": nn.ReLU(inplace=True),
+            "maxpool": nn.MaxPool2d(3, 2, 1),
+        }
+    )
+    inplanes = width
+    for i, planes in enumerate(widths):
+        stride = 1 if i == 0 else 2
+        trunk[f"layer{i + 1}"] = nn.Sequential(
+            _BasicBlock(inplanes, planes, stride), _BasicBlock(planes, planes)
+        )
+        inplanes = planes
+    for module in trunk.modules():
+        if isinstance(module, nn.Conv2d):
+            nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+    return trunk
+
+
+class ResNet18Encoder(nn.Module):
+    """ResNet-18's convolutional trunk, then a 3 x 3 convolution to 256 channels, pooled to 4 x 4.
+
+    The trunk is torchvision's ``resnet18`` layer for layer (``conv1`` ... ``layer4``, the same
+    parameter names, so its ImageNet state dict loads), defined here because torchvision does
+    not import beside every torch build. CMR and TTP take ``layer4``'s output, reduce it to 256
+    channels and flatten a 4 x 4 map; the adaptive pooling makes that 4 x 4 for any input size
+    from 64 px up (128 px gives it directly from ``layer4``'s stride of 32).
+
+    Args:
+        out_channels: channels of the output map (256 in CMR and TTP).
+        width: base width of the trunk; 64 is ResNet-18, smaller values (16, 32) give the
+            same architecture with fewer channels, for quick runs on a CPU.
+        pretrained: ``None`` (random initialisation), or the path of a torchvision
+            ``resnet18`` state dict (e.g. ``resnet18-f37072fd.pth``) to load into the trunk
+            (``width`` must be 64). Nothing is downloaded.
+        output_size: spatial size of the output map (4).
+
+    Example:
+        >>> encoder = ResNet18Encoder(width=16)
+        >>> encoder(torch.rand(2, 3, 64, 64)).shape
+        torch.Size([2, 256, 4, 4])
+    """
+
+    def __init__(
+        self,
+        out_channels: int = 256,
+        *,
+        width: int = 64,
+        pretrained: str | os.PathLike | None = None,
+        output_size: int = 4,
+    ) -> None:
+        super().__init__()
+        if width < 1 or out_channels < 1 or output_size < 1:
+            raise ValueError(
+                f"width, out_channels, output_size: expected positive ints, got {width}, "
+                f"{out_channels}, {output_size}"
+            )
+        self.trunk = _resnet18_trunk(width)
+        self.reduce = nn.Sequential(
+            nn.Conv2d(8 * width, out_channels, 3, 1, 1),
+            nn.LeakyReLU(0.2, inplace=True),
+            nn.AdaptiveAvgPool2d(output_size),
+        )
+        self.out_channels = out_channels
+        self.output_size = output_size
+        if pretrained is not None:
+            if width != 64:
+                raise ValueError(f"pretrained: weights need width=64, got width={width}")
+            self.load_trunk(pretrained)
+        # ImageNet normalisation, applied inside so inputs stay images in [0, 1]
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
+
+    def load_trunk(self, path: str | os.PathLike) -> None:
+        """Load a torchvision ``resnet18`` state dict into the trunk (its ``fc`` is ignored)."""
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+        missing, unexpected = self.trunk.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"pretrained: {path} is not a resnet18 state dict (missing {missing[:3]}, "
+                f"unexpected {unexpected[:3]})"
+            )
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) images in [0, 1] -> (B, out_channels, output_size, output_size)."""
+        check_tensor(image, "image", (None, 3, None, None))
+        x = (image - self.mean) / self.std
+        for name in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"):
+            x = self.trunk[name](x)
+        return self.reduce(x)

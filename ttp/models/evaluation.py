@@ -1,0 +1,168 @@
+r"""Evaluation of a reconstructor on a test split, with the field's protocols.
+
+:func:`evaluate` returns, for a :class:`~ttp.models.TTP` or :class:`~ttp.models.CMRBaseline`
+and a dataset with ground truth (``ttp.data.SyntheticCategory``):
+
+- ``"mask_iou"``: the CUB protocol of CMR and TTP, :func:`~ttp.metrics.mask_iou` of the
+  unthresholded soft silhouette (at the image size) and the mask, averaged over the images;
+- ``"pck_0.1"``, ``"pck_0.15"``: CMR's keypoint PCK (:func:`~ttp.metrics.keypoint_pck`) of
+  the projected template keypoints (``keypoint_matrix @ projected``), each error divided by
+  ``max(bbox width, bbox height)``, macro-averaged over the keypoints of the whole split;
+- ``"rotation_error_deg"``: the mean geodesic angle (:func:`~ttp.metrics.rotation_error`)
+  between the predicted and the ground-truth camera rotations, degrees;
+- ``"vertex_error"``: the mean vertex distance to the ground truth after the best similarity
+  alignment (:func:`~ttp.metrics.aligned_vertex_error`), in units of the template's RMS
+  radius (1 for a normalised template).
+
+A metric whose ground truth the dataset does not carry (keypoints, ``"rotation"``,
+``"vertices"``) is left out of the result.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ttp.geometry.validation import check_tensor
+from ttp.metrics import aligned_vertex_error, keypoint_pck, mask_iou, rotation_error
+
+from .reconstruction import MeshReconstructor
+from .trainer import _collate
+
+__all__ = ["METRICS", "evaluate"]
+
+#: the metrics of :func:`evaluate`, in order
+METRICS = ("mask_iou", "pck_0.1", "pck_0.15", "rotation_error_deg", "vertex_error")
+PCK_THRESHOLDS = (0.1, 0.15)
+
+
+def _bbox_size(batch: dict[str, torch.Tensor], mask: torch.Tensor) -> torch.Tensor:
+    """(B,) ``max(width, height)`` of ``batch["bbox"]`` (NDC ``x_min, y_min, x_max, y_max``),
+    or of the mask's pixel extent (NDC) without a box."""
+    bbox = batch.get("bbox")
+    if bbox is None:
+        height, width = mask.shape[-2:]
+        rows, cols = mask.amax(-1) > 0.5, mask.amax(-2) > 0.5
+        row_ids = torch.arange(height, device=mask.device)
+        col_ids = torch.arange(width, device=mask.device)
+        h = (row_ids.where(rows, -1).amax(-1) - row_ids.where(rows, height).amin(-1) + 1) * 2
+        w = (col_ids.where(cols, -1).amax(-1) - col_ids.where(cols, width).amin(-1) + 1) * 2
+        return torch.maximum(w / width, h / height).clamp(min=2.0 / max(height, width))
+    check_tensor(bbox, "bbox", (mask.shape[0], 4))
+    return torch.maximum(bbox[:, 2] - bbox[:, 0], bbox[:, 3] - bbox[:, 1])
+
+
+@torch.no_grad()
+def evaluate(
+    model: MeshReconstructor,
+    dataset: object,
+    *,
+    keypoint_matrix: torch.Tensor | None = None,
+    batch_size: int = 64,
+    solver: torch.nn.Module | None = None,
+    unit: float | None = None,
+    device: torch.device | str | None = None,
+) -> dict[str, float]:
+    r"""The test metrics of a reconstructor (see the module docstring).
+
+    The model runs in evaluation mode (BatchNorm with running statistics) with the
+    deformation on, without gradients; its training mode is restored afterwards.
+
+    Args:
+        model: a :class:`~ttp.models.TTP` or :class:`~ttp.models.CMRBaseline`.
+        dataset: samples with ``"image"``, ``"mask"`` and, for the other metrics,
+            ``"keypoints"``, ``"keypoint_visibility"``, ``"bbox"`` (or the box of the mask),
+            ``"rotation"`` (3, 3) and ``"vertices"`` (N, 3); a ``batch(indices)`` method is
+            used when present.
+        keypoint_matrix: (P, N) the template's keypoint matrix (for PCK).
+        batch_size: images per forward pass.
+        solver: a solver to use instead of the model's for this evaluation (TTP only), e.g.
+            ``PoseDeformSolver(method="alternate", n_iters=2)`` for the test-time iteration
+            ablation.
+        unit: the unit of the vertex error; None for the RMS radius of the model's initial
+            template.
+        device: where to run; None for the model's device.
+
+    Returns:
+        The metrics by name, a subset of ``METRICS`` in that order.
+
+    Raises:
+        ValueError: ``solver`` given for a model without one.
+
+    Example:
+        >>> import trimesh
+        >>> from ttp.models.encoder import ResNet18Encoder
+        >>> from ttp.models.ttp_model import TTP
+        >>> sphere = trimesh.creation.icosphere(subdivisions=1)
+        >>> verts = torch.as_tensor(sphere.vertices, dtype=torch.float32)
+        >>> _ = torch.manual_seed(0)
+        >>> model = TTP(verts, torch.as_tensor(sphere.faces), num_basis=2,
+        ...             encoder=ResNet18Encoder(width=4))
+        >>> data = [{"image": torch.rand(3, 16, 16), "mask": torch.ones(16, 16),
+        ...          "rotation": torch.eye(3), "vertices": verts}] * 3
+        >>> sorted(evaluate(model, data, batch_size=2))
+        ['mask_iou', 'rotation_error_deg', 'vertex_error']
+    """
+    if not isinstance(model, MeshReconstructor):
+        raise TypeError(f"model: expected a TTP or CMRBaseline, got {type(model).__name__}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size: expected a positive int, got {batch_size!r}")
+    if solver is not None and not hasattr(model, "solver"):
+        raise ValueError(f"solver: {type(model).__name__} has no solver to replace")
+    device = model.template_init.device if device is None else torch.device(device)
+    dtype = model.template_init.dtype
+    if keypoint_matrix is not None:
+        check_tensor(keypoint_matrix, "keypoint_matrix", (None, model.num_verts))
+        keypoint_matrix = keypoint_matrix.to(device=device, dtype=dtype)
+    if unit is None:
+        template = model.template_init
+        unit = float(template.square().sum(-1).mean().sqrt())
+    training = model.training
+    original_solver = getattr(model, "solver", None)
+    model.to(device).eval()
+    if solver is not None:
+        model.solver = solver
+    collected: dict[str, list[torch.Tensor]] = {}
+
+    def keep(name: str, value: torch.Tensor) -> None:
+        collected.setdefault(name, []).append(value.detach().to("cpu", torch.float64))
+
+    try:
+        for start in range(0, len(dataset), batch_size):
+            indices = list(range(start, min(start + batch_size, len(dataset))))
+            batch = {
+                k: v.to(device=device, dtype=dtype if v.is_floating_point() else None)
+                for k, v in _collate(dataset, indices).items()
+                if isinstance(v, torch.Tensor)
+            }
+            image, mask = batch["image"], batch["mask"]
+            recon = model(image)
+            renders = model.render(recon, size=image.shape[-1], texture=False, mirrored=False)
+            keep("mask_iou", mask_iou(renders.silhouette, mask, reduction="none"))
+            if keypoint_matrix is not None and "keypoints" in batch:
+                keep("kp_pred", torch.einsum("pn,bnd->bpd", keypoint_matrix, recon.projected))
+                keep("kp_true", batch["keypoints"])
+                visibility = batch.get("keypoint_visibility")
+                if visibility is None:
+                    visibility = batch["keypoints"].new_ones(batch["keypoints"].shape[:2])
+                keep("kp_vis", visibility.to(dtype))
+                keep("kp_norm", _bbox_size(batch, mask))
+            if "rotation" in batch:
+                keep("rotation_error_deg", rotation_error(recon.camera.rotation, batch["rotation"]))
+            if "vertices" in batch:
+                keep("vertex_error", aligned_vertex_error(recon.vertices, batch["vertices"], unit))
+    finally:
+        if solver is not None:
+            model.solver = original_solver
+        model.train(training)
+    cat = {name: torch.cat(values) for name, values in collected.items()}
+    result = {"mask_iou": float(cat["mask_iou"].mean())}
+    if "kp_pred" in cat:
+        pck = keypoint_pck(
+            cat["kp_pred"], cat["kp_true"], cat["kp_vis"], cat["kp_norm"], PCK_THRESHOLDS
+        )
+        for threshold, value in zip(PCK_THRESHOLDS, pck.tolist(), strict=True):
+            result[f"pck_{threshold}"] = value
+    for name in ("rotation_error_deg", "vertex_error"):
+        if name in cat:
+            result[name] = float(cat[name].mean())
+    return result
