@@ -5,4 +5,9 @@ set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
 bash scripts/setup_env.sh
-exec "$root/.venv/bin/python" examples/demo_geometry.py "$@"
+# --quick (the README default, <= 10 minutes on 2 cores) unless the caller chose a mode
+case " $* " in
+  *" --tiny "* | *" --full "* | *" --quick "*) mode=() ;;
+  *) mode=(--quick) ;;
+esac
+exec "$root/.venv/bin/python" examples/reproduce_ttp.py ${mode[@]+"${mode[@]}"} "$@"

@@ -26,6 +26,7 @@ def pytest_configure(config: pytest.Config) -> None:
     # a loaded 2-core machine they oversubscribe it (5-20x slower); TTP_TEST_THREADS overrides.
     torch.set_num_threads(int(os.environ.get("TTP_TEST_THREADS", "1")))
 
+
 #: absolute/relative tolerances by dtype, for values that should agree to rounding
 TOLERANCES = {
     torch.float32: {"atol": 1e-5, "rtol": 1e-5},

@@ -27,3 +27,34 @@ def test_demo_geometry(tmp_path: Path) -> None:
     assert report["so3"]["float64"]["max_roundtrip_error"] < 1e-12
     assert all(v["gradients_finite"] for v in report["so3"].values())
     assert (out / "views.png").stat().st_size > 0
+
+
+def test_reproduce_ttp_tiny(tmp_path: Path) -> None:
+    """The main job end to end at a size of seconds: every output the README promises."""
+    out = tmp_path / "ttp"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "reproduce_ttp.py"), "--tiny", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads((out / "metrics.json").read_text())
+    expected = {"ttp_kp", "ttp_nokp", "ttp_rigid_kp", "ttp_rigid_nokp", "cmr_kp", "cmr_nokp"}
+    assert set(report["methods"]) == expected
+    keys = {"mask_iou", "pck_0.1", "pck_0.15", "rotation_error_deg", "vertex_error"}
+    for metrics in (*report["methods"].values(), *report["iterations"].values()):
+        assert keys <= set(metrics)
+        assert 0 <= metrics["mask_iou"] <= 1 and 0 <= metrics["pck_0.1"] <= metrics["pck_0.15"] <= 1
+    assert sorted(report["iterations"]) == ["1", "2", "3", "4"]
+    assert sorted(report["basis"]) == ["0", "2"]
+    results = (out / "results.md").read_text()
+    for table in ("Table 1", "Table 2", "Table 3"):
+        assert table in results
+    for figure in ("qualitative.png", "training.png", "basis.png"):
+        assert (out / figure).stat().st_size > 0
+    obj = (out / "meshes" / "ttp_kp_test0.obj").read_text().splitlines()
+    # the tiny preset's template is the bird on a once-subdivided icosahedron
+    assert sum(line.startswith("v ") for line in obj) == 42
+    assert sum(line.startswith("f ") for line in obj) == 80
+    assert (out / "runs" / "ttp_kp" / "log.csv").is_file()
