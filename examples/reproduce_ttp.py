@@ -195,7 +195,7 @@ def shaded(verts: torch.Tensor, faces: torch.Tensor, camera: WeakPerspectiveCame
     fragments = rasterize(ndc, faces, size)
     normals = vertex_normals(verts, faces) @ camera.rotation.transpose(1, 2)
     light = torch.tensor([0.3, -0.5, -0.8]) / math.sqrt(0.98)
-    shade = (0.25 + 0.75 * (-(normals @ light)).clamp(min=0))[..., None]
+    shade = (0.25 + 0.75 * (normals @ light).clamp(min=0))[..., None]  # light towards -z
     grey = interpolate(fragments, faces, shade)[..., 0, 0]
     return grey, fragments.foreground
 
