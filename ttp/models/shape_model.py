@@ -280,11 +280,13 @@ def _polish(Q: torch.Tensor, a: torch.Tensor, b: torch.Tensor, steps: int = 20) 
 
 
 def _metric_upgrade(
-    a: torch.Tensor, b: torch.Tensor, restarts: int, generator: torch.Generator | None
-) -> torch.Tensor:
-    """(r, 3) the corrective matrix that makes the camera rows orthonormal up to scale."""
+    a: torch.Tensor, b: torch.Tensor, restarts: int, generator: torch.Generator
+) -> list[torch.Tensor]:
+    """The (r, 3) corrective matrices that make the camera rows orthonormal up to scale: the
+    minimisers from every start whose squared residual is within 1% of the best, or below
+    ``eps`` (an exact fit up to rounding)."""
     r = a.shape[1]
-    best, best_loss = None, math.inf
+    found = []
     for attempt in range(restarts):
         if attempt == 0:
             start = torch.eye(r, 3, dtype=a.dtype, device=a.device)
@@ -308,10 +310,10 @@ def _metric_upgrade(
         with torch.enable_grad():
             opt.step(closure)
         Q = _polish(Q.detach(), a, b)
-        loss = float(_metric_loss(Q, a, b))
-        if loss < best_loss:
-            best, best_loss = Q, loss
-    return best
+        found.append((float(_metric_loss(Q, a, b)), Q))
+    best = min(loss for loss, _ in found)
+    floor = torch.finfo(a.dtype).eps
+    return [Q for loss, Q in found if loss <= 1.01 * best + floor]
 
 
 def _rotations_from_rows(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -344,6 +346,32 @@ def _frame_costs(points2d, visibility, rows, translation, shape) -> torch.Tensor
     return (visibility * ((points2d - projected) ** 2).sum(-1)).sum(-1)
 
 
+def _rigid_from_rows(
+    u: torch.Tensor, v: torch.Tensor, rows: torch.Tensor, translation: torch.Tensor
+) -> RigidFactorization:
+    """The rigid fit for (F, 2, 3) upgraded camera rows: nearest scaled rotations, each
+    image's sign of the rows chosen for the smaller error, least-squares shape, normalised."""
+    rotation, scale = _rotations_from_rows(rows)
+    flip = torch.tensor([-1.0, -1.0, 1.0], dtype=u.dtype, device=u.device)[:, None]
+    for _ in range(10):
+        rows = scale[:, None, None] * rotation[:, :2]
+        shape = _rigid_shape(u, v, rows, translation)
+        kept = _frame_costs(u, v, rows, translation, shape)
+        flipped = _frame_costs(u, v, -rows, translation, shape)
+        better = flipped < kept * (1 - 1e3 * torch.finfo(u.dtype).eps)
+        if not bool(better.any()):
+            break
+        rotation = torch.where(better[:, None, None], flip * rotation, rotation)
+    rows = scale[:, None, None] * rotation[:, :2]
+    shape = _rigid_shape(u, v, rows, translation)
+    template, rms = _normalize_shape(shape)
+    # the translation absorbs the mean that the normalisation removes, the scale its size
+    translation = translation + rows @ shape.mean(0)
+    scale = scale * rms
+    cost = _frame_costs(u, v, scale[:, None, None] * rotation[:, :2], translation, template)
+    return RigidFactorization(template, rotation, translation, scale, cost)
+
+
 def rigid_factorization(
     points2d: torch.Tensor,
     visibility: torch.Tensor | None = None,
@@ -365,13 +393,18 @@ def rigid_factorization(
         {\sum_f (\|a_f Q\|^2 + \|b_f Q\|^2)^2}
 
     (:math:`a_f, b_f` the rows of :math:`M` for image :math:`f`), by L-BFGS from ``restarts``
-    starts. With ``rank=3`` this is Tomasi-Kanade with the metric upgrade. A larger rank
-    :math:`r = 3K` keeps the cameras right when the shape deforms: :math:`M Q` is then the
-    first corrective triplet of a rank-3K non-rigid factorisation (Xiao & Kanade 2004; Dai, Li
-    & He 2012), whose rows are each frame's rotation times a coefficient. The nearest scaled
+    starts, each polished by Levenberg-Marquardt with the analytic Jacobian. With ``rank=3``
+    this is Tomasi-Kanade with the metric upgrade. A larger rank keeps the cameras right when
+    the shape deforms: at rank :math:`3(K+1)` (a template and K modes) :math:`M Q` is a
+    corrective triplet of the non-rigid factorisation (Xiao & Kanade 2004; Dai, Li & He 2012),
+    whose rows are each frame's rotation times a mixture of its coefficients. The nearest scaled
     rotation to each image's rows gives :math:`(R_f, s_f)`; the sign of each image's rows (which
     a coefficient may flip) is then chosen for the smaller reprojection error, and the rigid
-    shape is the visibility-weighted least-squares solution for these cameras.
+    shape is the visibility-weighted least-squares solution for these cameras. Of the starts
+    whose residual is within 1% of the best (or exact to rounding), the one whose rigid fit has
+    the smallest reprojection error is kept: on exact low-rank data every mixture of the
+    triplets is an exact minimiser, and one whose coefficient nearly vanishes in some frames
+    gives those frames unreliable cameras.
 
     Missing or down-weighted entries are filled first by EM for weighted low-rank
     approximation: alternate a rank-:math:`r` SVD of the filled, centred matrix with refilling
@@ -383,7 +416,7 @@ def rigid_factorization(
         visibility: (F, P) weights in [0, 1], or None for all ones.
         rank: the factorisation rank :math:`r`, from 3 to ``min(2F, P - 1)``.
         restarts: starts of the metric upgrade (the first is the leading triplet, the others
-            random from ``generator``); the best is kept.
+            random from ``generator``).
         imputation_iters: the most EM rounds for missing entries.
         generator: the random generator of the restarts (CPU); None uses one seeded with 0,
             so the result is deterministic either way.
@@ -438,30 +471,13 @@ def rigid_factorization(
         matrix = (filled - translation[:, None]).transpose(1, 2).reshape(2 * frames, n)
         U, S, _ = torch.linalg.svd(matrix, full_matrices=False)
         M = U[:, :rank] * S[:rank].sqrt()
-        Q = _metric_upgrade(M[0::2], M[1::2], restarts, generator)
-        rows = torch.stack([M[0::2] @ Q, M[1::2] @ Q], 1)  # (F, 2, 3)
-        rotation, scale = _rotations_from_rows(rows)
-        flip = torch.tensor([-1.0, -1.0, 1.0], dtype=u.dtype, device=u.device)[:, None]
-        for _ in range(10):
-            rows = scale[:, None, None] * rotation[:, :2]
-            shape = _rigid_shape(u, v, rows, translation)
-            kept = _frame_costs(u, v, rows, translation, shape)
-            flipped = _frame_costs(u, v, -rows, translation, shape)
-            better = flipped < kept * (1 - 1e3 * torch.finfo(u.dtype).eps)
-            if not bool(better.any()):
-                break
-            rotation = torch.where(better[:, None, None], flip * rotation, rotation)
-        rows = scale[:, None, None] * rotation[:, :2]
-        shape = _rigid_shape(u, v, rows, translation)
-        template, rms = _normalize_shape(shape)
-        # re-centre: the translation absorbs the mean that the normalisation removed
-        centre = shape.mean(0)
-        rows = scale[:, None, None] * rotation[:, :2]
-        translation = translation + rows @ centre
-        scale = scale * rms
-        rows = scale[:, None, None] * rotation[:, :2]
-        cost = _frame_costs(u, v, rows, translation, template)
-    return RigidFactorization(template, rotation, translation, scale, cost)
+        best = None
+        for Q in _metric_upgrade(M[0::2], M[1::2], restarts, generator):
+            rows = torch.stack([M[0::2] @ Q, M[1::2] @ Q], 1)  # (F, 2, 3)
+            fit = _rigid_from_rows(u, v, rows, translation)
+            if best is None or float(fit.cost.sum()) < float(best.cost.sum()):
+                best = fit
+    return best
 
 
 # ---------------------------------------------------------------------------------------------

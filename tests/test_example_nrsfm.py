@@ -1,0 +1,94 @@
+"""examples/nrsfm.py runs end to end at tiny sizes and writes the fields the issue asks for."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "examples" / "nrsfm.py"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    command = [sys.executable, str(SCRIPT), "--no-progress", "--threads", "1", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+
+def _check_outputs(path: Path, frames: int, points: int, k: int) -> dict[str, np.ndarray]:
+    with np.load(path) as data:
+        out = {key: data[key] for key in data.files}
+    assert out["shapes"].shape == (frames, points, 3)
+    assert out["shapes_camera"].shape == (frames, points, 3)
+    assert out["rotations"].shape == (frames, 3, 3)
+    assert out["coefficients"].shape == (frames, k)
+    assert out["basis"].shape == (k, points, 3) and out["template"].shape == (points, 3)
+    assert np.isfinite(out["shapes"]).all() and np.isfinite(out["shapes_camera"]).all()
+    # object-frame shapes are centred; rotations are orthonormal
+    assert np.abs(out["shapes"].mean(1)).max() < 1e-10
+    eye = np.broadcast_to(np.eye(3), (frames, 3, 3))
+    assert np.allclose(out["rotations"] @ out["rotations"].transpose(0, 2, 1), eye)
+    # the camera-frame shape is the object-frame one rotated (and shifted in x, y)
+    rotated = out["shapes"] @ out["rotations"].transpose(0, 2, 1)
+    centred = out["shapes_camera"] - out["shapes_camera"].mean(1, keepdims=True)
+    assert np.allclose(rotated, centred, atol=1e-9)
+    return out
+
+
+def test_synthetic_default(tmp_path: Path) -> None:
+    out_path = tmp_path / "synthetic.npz"
+    result = _run(
+        "--frames", "24", "--points", "10", "--k", "2", "--iterations", "12", "--out", str(out_path)
+    )
+    assert result.returncode == 0, result.stderr
+    assert "e3D =" in result.stdout and "camera frame" in result.stdout
+    out = _check_outputs(out_path, 24, 10, 2)
+    summary = json.loads(str(out["summary"]))
+    assert summary["sequence"] == "synthetic" and summary["k"] == 2
+    assert 0 <= float(out["e3d"]) < 0.5  # flat depth is about 0.5 on the benchmark
+
+
+def test_real_sequence_parses(tmp_path: Path, shared_data: Path) -> None:
+    path = shared_data / "nrsfm" / "yoga.mat"
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    import scipy.io
+
+    mat = scipy.io.loadmat(path)
+    frames, points = mat["W"].shape[0] // 2, mat["W"].shape[1]
+    out_path = tmp_path / "yoga.npz"
+    result = _run(str(path), "--k", "1", "--iterations", "2", "--out", str(out_path))
+    assert result.returncode == 0, result.stderr
+    out = _check_outputs(out_path, frames, points, 1)
+    # x, y of the camera-frame shape reproduce W up to the residual (the rows 2f, 2f + 1)
+    W = mat["W"].reshape(frames, 2, points).transpose(0, 2, 1)
+    residual = np.sqrt(((out["shapes_camera"][..., :2] - W) ** 2).sum(-1).mean())
+    assert residual < 0.2 * W.std()
+    assert 0 < float(out["e3d"]) < 1.0 and f"e3D = {float(out['e3d']):.4f}" in result.stdout
+    assert float(out["e3d_camera"]) > 0
+
+
+def test_npz_input_and_bad_input(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    shape = rng.standard_normal((8, 3))
+    frames = 10
+    W = np.zeros((2 * frames, 8))
+    for f in range(frames):
+        q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        W[2 * f : 2 * f + 2] = (shape @ q.T)[:, :2].T
+    W[3, 5] = np.nan  # a missing point
+    np.savez(tmp_path / "tracks.npz", W=W)
+    out_path = tmp_path / "tracks_out.npz"
+    result = _run(
+        str(tmp_path / "tracks.npz"), "--k", "0", "--iterations", "3", "--out", str(out_path)
+    )
+    assert result.returncode == 0, result.stderr
+    assert "1 missing" in result.stdout and "e3D" not in result.stdout
+    _check_outputs(out_path, frames, 8, 0)
+    (tmp_path / "bad.txt").write_text("W")
+    bad = _run(str(tmp_path / "bad.txt"))
+    assert bad.returncode != 0 and ".mat or .npz" in bad.stderr
