@@ -301,21 +301,27 @@ def _cell(metrics: dict, key: str) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
+def metric_table(title: str, labels: list[str], rows: dict[str, dict]) -> list[str]:
+    """A markdown table: one row per entry of ``rows``, the label columns then the metrics."""
+    lines = [f"## {title}", "", "| " + " | ".join([*labels, *METRIC_NAMES]) + " |"]
+    lines.append("|" + "---|" * (len(labels) + len(METRIC_NAMES)))
+    for label, metrics in rows.items():
+        cells = [label, *(_cell(metrics, k) for k in METRIC_NAMES)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def results_markdown(report: dict) -> str:
-    methods = report["methods"]
-    header = "| method | keypoints | " + " | ".join(METRIC_NAMES) + " |"
-    rule = "|" + "---|" * (len(METRIC_NAMES) + 2)
+    families = {"ttp": "TTP", "ttp_rigid": "TTP rigid", "cmr": "CMR"}
+    table1 = {
+        f"{families[name.rsplit('_', 1)[0]]} | {'yes' if name.endswith('_kp') else 'no'}": m
+        for name, m in ((n, report["methods"].get(n)) for n in METHODS)
+        if m is not None
+    }
     lines = ["# TTP reproduction on the synthetic bird category", ""]
     lines += [f"Mode `{report['config']['mode']}`; {report['config']['summary']}.", ""]
-    lines += ["## Table 1: TTP against the CMR baseline", "", header, rule]
-    for name in METHODS:
-        if name in methods:
-            family = {"ttp": "TTP", "ttp_rigid": "TTP rigid", "cmr": "CMR"}[name.rsplit("_", 1)[0]]
-            kp = "yes" if name.endswith("_kp") else "no"
-            row = " | ".join(_cell(methods[name], k) for k in METRIC_NAMES)
-            lines.append(f"| {family} | {kp} | {row} |")
+    lines += metric_table("Table 1: TTP against the CMR baseline", ["method", "keypoints"], table1)
     lines += [
-        "",
         "Mask IoU and PCK are the CUB/CMR protocols; rotation error (degrees) and vertex "
         "error (after similarity alignment, in units of the template's RMS radius) use "
         "the ground truth the paper could not measure. Higher is better for the first "
@@ -323,25 +329,11 @@ def results_markdown(report: dict) -> str:
         "",
     ]
     if report["iterations"]:
-        lines += [
-            "## Table 2: solver iterations at test time (`ttp_kp`)",
-            "",
-            "| iterations | " + " | ".join(METRIC_NAMES) + " |",
-            "|" + "---|" * (len(METRIC_NAMES) + 1),
-        ]
-        for n, metrics in report["iterations"].items():
-            lines.append(f"| {n} | " + " | ".join(_cell(metrics, k) for k in METRIC_NAMES) + " |")
-        lines.append("")
+        title = "Table 2: solver iterations at test time (`ttp_kp`)"
+        lines += metric_table(title, ["iterations"], report["iterations"])
     if report["basis"]:
-        lines += [
-            "## Table 3: size of the deformation basis (keypoints on)",
-            "",
-            "| K | " + " | ".join(METRIC_NAMES) + " |",
-            "|" + "---|" * (len(METRIC_NAMES) + 1),
-        ]
-        for k, metrics in report["basis"].items():
-            lines.append(f"| {k} | " + " | ".join(_cell(metrics, m) for m in METRIC_NAMES) + " |")
-        lines.append("")
+        title = "Table 3: size of the deformation basis (keypoints on)"
+        lines += metric_table(title, ["K"], report["basis"])
     lines += ["## Training time (seconds)", ""]
     lines += [f"- {name}: {seconds:.0f}" for name, seconds in report["seconds"].items()]
     return "\n".join(lines) + "\n"
