@@ -46,6 +46,7 @@ from ttp.models.cmr import CMRBaseline
 from ttp.models.encoder import ResNet18Encoder
 from ttp.models.evaluation import evaluate
 from ttp.models.objective import LossWeights
+from ttp.models.reconstruction import canonical_view
 from ttp.models.trainer import TrainConfig, Trainer, seed_everything
 from ttp.models.ttp_model import TTP
 from ttp.render import interpolate, project_mesh, rasterize
@@ -111,12 +112,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument("--no-figures", action="store_true")
-    for key, value in PRESETS["quick"].items():
-        kind = int if not isinstance(value, tuple) else None
-        if kind is None:
-            parser.add_argument(f"--{key.replace('_', '-')}", type=int, nargs="+", default=None)
-        else:
-            parser.add_argument(f"--{key.replace('_', '-')}", type=kind, default=None)
+    for key, value in PRESETS["quick"].items():  # every preset size can be overridden
+        nargs = "+" if isinstance(value, tuple) else None
+        parser.add_argument(f"--{key.replace('_', '-')}", type=int, nargs=nargs, default=None)
     args = parser.parse_args(argv)
     args.mode = "tiny" if args.tiny else "quick" if args.quick else "full"
     for key, value in PRESETS[args.mode].items():
@@ -246,22 +244,17 @@ def basis_figure(model, template, path: Path, modes: int = 4, size: int = 96) ->
     basis = getattr(model, "basis", None)
     if basis is None or basis.shape[0] == 0:
         return
-    verts = model.template if hasattr(model, "template") else template.verts
+    verts = model.template
     modes = min(modes, basis.shape[0])
-    amplitude = (
-        2.0
-        * verts.norm(dim=-1).mean()
-        / basis[:modes].flatten(1).norm(dim=1).clamp_min(1e-8)
-        * math.sqrt(verts.shape[0])
-    )
-    from ttp.models.reconstruction import canonical_view
-
+    # each mode drawn with an RMS vertex displacement of half the template's mean radius
+    rms = basis[:modes].square().sum(-1).mean(-1).sqrt().clamp_min(1e-8)
+    scale = 0.5 * verts.norm(dim=-1).mean() / rms
     rotation = canonical_view()[None]
     camera = WeakPerspectiveCamera(rotation, torch.zeros(1, 2), torch.full((1,), 0.45))
     fig, axes = plt.subplots(modes, 3, figsize=(6.6, 2.2 * modes), squeeze=False)
     for k in range(modes):
         for j, sign in enumerate((-1.0, 0.0, 1.0)):
-            shape = verts + sign * 0.25 * amplitude[k] * basis[k]
+            shape = verts + sign * scale[k] * basis[k]
             grey, mask = shaded(shape[None], template.faces, camera, size)
             axes[k, j].imshow(
                 torch.where(mask[0], grey[0], torch.ones_like(grey[0])), cmap="gray", vmin=0, vmax=1

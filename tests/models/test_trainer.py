@@ -236,7 +236,7 @@ def test_fit_stages_logs_and_checkpoint(data, tmp_path) -> None:
 
 
 class _Crash(Exception):
-    pass
+    """The simulated kill of a training run."""
 
 
 class _CrashingData:
