@@ -369,3 +369,21 @@ def test_index_errors(data):
         data.batch([])
     assert int(data[-1]["index"]) == 15
     assert int(data[torch.tensor(2)]["index"]) == 2
+
+
+def test_corrupt_cache_is_regenerated_with_a_warning(tmp_path):
+    kwargs = dict(size=3, image_size=8, progress=False, cache_dir=tmp_path)
+    first = SyntheticCategory("val", **kwargs)
+    first.cache_path.write_bytes(first.cache_path.read_bytes()[:100])  # truncated
+    with pytest.warns(RuntimeWarning, match="unreadable"):
+        again = SyntheticCategory("val", **kwargs)
+    assert_samples_equal(again.batch([0, 1, 2]), first.batch([0, 1, 2]))
+    SyntheticCategory("val", **kwargs)  # the rewritten file loads without a warning
+
+
+def test_images_are_contiguous(tmp_path):
+    fresh = SyntheticCategory("val", size=3, image_size=8, progress=False)
+    cached = SyntheticCategory("val", size=3, image_size=8, progress=False, cache_dir=tmp_path)
+    for data in (fresh, cached):
+        assert data.batch([0, 2])["image"].is_contiguous()
+        assert data[1]["image"].is_contiguous()

@@ -76,3 +76,37 @@ def test_errors(tmp_path) -> None:
         ResNet18Encoder(pretrained=bad)
     with pytest.raises(ShapeError, match="image"):
         ResNet18Encoder(width=4)(torch.rand(2, 1, 32, 32))
+
+
+CHANNELS_LAST_SCRIPT = """
+import torch
+torch.set_num_threads(1)
+from ttp.models.encoder import ResNet18Encoder
+torch.manual_seed(0)
+encoder = ResNet18Encoder(width=4)
+image = torch.rand(8, 32, 32, 3).permute(0, 3, 1, 2)  # channels-last, like a permuted render
+reference = ResNet18Encoder(width=4)
+reference.load_state_dict(encoder.state_dict())
+for _ in range(4):
+    encoder(image).square().sum().backward()
+out, expected = encoder(image), reference(image.contiguous())
+assert torch.allclose(out, expected, atol=1e-5), (out - expected).abs().max()
+print("ok")
+"""
+
+
+def test_channels_last_input_is_safe_with_one_thread() -> None:
+    """oneDNN's convolution backward on channels-last inputs with few channels corrupted the
+    heap with one thread (a crash a few steps later); the encoder makes its input contiguous.
+    Run in a subprocess: the failure is the death of the process."""
+    import subprocess
+    import sys
+
+    result = subprocess.run(
+        [sys.executable, "-c", CHANNELS_LAST_SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]

@@ -6,8 +6,19 @@ index)``, so any sample is reproducible on its own, independently of the order s
 asked for, of batching and of the number of ``DataLoader`` workers; the splits use disjoint
 seed streams. The default split sizes are ``SPLITS`` (train 5000, val 500, test 1000).
 Renders use :mod:`ttp.render` (z-buffer, per-vertex colours, Lambertian shading) and are
-quantised to 8 bits like a real photograph, so a cached dataset is bit-identical to one
-generated on the fly.
+quantised to 8 bits like a real photograph.
+
+Batch invariance. The random draws are per sample; everything computed from them (shape,
+camera, projection, render, shading) is computed in float64 and rounded once, to float32 or to
+the 8-bit image. Matrix products and transcendental functions may round differently with the
+batch size, the thread count or the CPU's vector width (BLAS kernels pick their blocking by
+shape; vectorised and scalar ``exp``/``sin`` differ in the last bit), but a float64 difference
+of a few ulps survives a rounding to float32 or to 8 bits only when the value lies that close
+to a rounding boundary (about one value in 10^8 for float32). So a cached split, a batch and
+samples generated one by one are equal, value for value, on any CPU, which the tests check
+with generation batched differently and under different BLAS code paths and thread counts.
+The cache file's name holds a digest of the settings and of the source of every module the
+generation runs, so a change of either regenerates it.
 """
 
 from __future__ import annotations
@@ -16,8 +27,10 @@ import hashlib
 import math
 import operator
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from functools import cache
 from pathlib import Path
 
 import torch
@@ -34,7 +47,7 @@ __all__ = ["SPLITS", "PoseDistribution", "SyntheticCategory", "camera_from_batch
 SPLITS = {"train": 5000, "val": 500, "test": 1000}
 
 #: bumped whenever the generator changes what a seed produces (it is part of the cache key)
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 # object frame (beak at -y, up +z) to a side view: front -> image right, up -> image up
 _BASE_VIEW = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -256,6 +269,7 @@ class SyntheticCategory(torch.utils.data.Dataset):
         self.size = size
         self.image_size = image_size
         self.template = template.to(device="cpu", dtype=torch.float32)
+        self._template64 = self.template.to(dtype=torch.float64)
         self._closed_template = is_closed(self.template.faces)
         self.seed = seed
         self.pose = pose
@@ -322,9 +336,11 @@ class SyntheticCategory(torch.utils.data.Dataset):
         return torch.stack(u), torch.stack(c), torch.stack(noise)
 
     def _parameters(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
-        """The drawn shape and camera of ``indices``, and the uniforms of their appearance."""
-        t = self.template
-        u, cu, noise = self._draws(indices)
+        """The drawn shape and camera of ``indices``, and the uniforms of their appearance
+        (float64)."""
+        t = self._template64
+        # float64 from here on (see the module docstring: rounded once, so batch-invariant)
+        u, cu, noise = (x.to(torch.float64) for x in self._draws(indices))
         batch = len(indices)
         u_pose, u = u[:, :_POSE_DRAWS], u[:, _POSE_DRAWS:]
         u_tex, u = u[:, : appearance.TEXTURE_DRAWS], u[:, appearance.TEXTURE_DRAWS :]
@@ -342,11 +358,11 @@ class SyntheticCategory(torch.utils.data.Dataset):
             torch.deg2rad(lo + (hi - lo) * u_pose[:, k])
             for k, (lo, hi) in enumerate((pose.azimuth, pose.elevation, pose.roll))
         ]
-        zeros = torch.zeros(batch)
+        zeros = torch.zeros(batch, dtype=torch.float64)
         rz_obj = so3_exp(torch.stack((zeros, zeros, angles[0]), -1))
         rx = so3_exp(torch.stack((angles[1], zeros, zeros), -1))
         rz_cam = so3_exp(torch.stack((zeros, zeros, angles[2]), -1))
-        rotation = rz_cam @ rx @ torch.tensor(_BASE_VIEW) @ rz_obj
+        rotation = rz_cam @ rx @ torch.tensor(_BASE_VIEW, dtype=torch.float64) @ rz_obj
         rotated = verts @ rotation.transpose(1, 2)
         lo, hi = rotated[..., :2].amin(1), rotated[..., :2].amax(1)
         fill = pose.fill[0] + (pose.fill[1] - pose.fill[0]) * u_pose[:, 3]
@@ -369,7 +385,7 @@ class SyntheticCategory(torch.utils.data.Dataset):
 
     def _render(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
         """The encoded samples (image as uint8, mask as bool) of ``indices``."""
-        t = self.template
+        t = self._template64
         size = self.image_size
         drawn = self._parameters(indices)
         verts, rotation = drawn["vertices"], drawn["rotation"]
@@ -388,19 +404,23 @@ class SyntheticCategory(torch.utils.data.Dataset):
         mask = fragments.foreground
         background = appearance.backgrounds(drawn["background"], hue, size, size)
         image = torch.where(mask[:, None], foreground, background) + 0.01 * drawn["noise"]
-        image = (image.clamp(0, 1) * 255).round().to(torch.uint8)
+        # NCHW-contiguous (the permute above leaves it channels-last), as images are expected
+        image = (image.clamp(0, 1) * 255).round().to(torch.uint8).contiguous()
 
         points = ndc[..., :2]
-        keypoint_visibility = t.keypoints_of(visible.float()[..., None])[..., 0] >= 0.5
-        return {
-            "image": image,
-            "mask": mask,
+        keypoint_visibility = t.keypoints_of(visible.to(ndc.dtype)[..., None])[..., 0] >= 0.5
+        geometry = {
             "keypoints": t.keypoints_of(points),
-            "keypoint_visibility": keypoint_visibility,
             "bbox": torch.cat((points.amin(1), points.amax(1)), -1),
             **{k: drawn[k] for k in ("rotation", "translation", "scale", "viewpoint")},
             "coefficients": drawn["coefficients"],
             "vertices": verts,
+        }
+        return {
+            "image": image,
+            "mask": mask,
+            "keypoint_visibility": keypoint_visibility,
+            **{k: v.to(torch.float32) for k, v in geometry.items()},  # the one rounding
             "vertex_visibility": visible,
             "index": torch.as_tensor(indices, dtype=torch.int64),
         }
@@ -410,6 +430,7 @@ class SyntheticCategory(torch.utils.data.Dataset):
     def _settings(self) -> dict[str, object]:
         return {
             "version": GENERATOR_VERSION,
+            "source": _source_digest(),
             "template": _tensor_digest(self.template),
             "split": self.split,
             "size": self.size,
@@ -429,9 +450,16 @@ class SyntheticCategory(torch.utils.data.Dataset):
     def _load_or_generate(self, progress: bool) -> dict[str, torch.Tensor]:
         path = Path(self.cache_path)
         if path.is_file():
-            stored = torch.load(path, map_location="cpu", weights_only=True)
-            if stored.get("settings") == repr(self._settings()):
-                return stored["samples"]
+            try:
+                stored = torch.load(path, map_location="cpu", weights_only=True)
+                if stored.get("settings") == repr(self._settings()):
+                    return stored["samples"]
+            except Exception as error:  # a truncated or corrupt file: render it again
+                warnings.warn(
+                    f"cache_dir: {path} is unreadable ({type(error).__name__}); regenerating it",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
         from tqdm.auto import tqdm
 
         chunks = []
@@ -490,6 +518,24 @@ def _decode(encoded: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     out["image"] = encoded["image"].to(torch.float32) / 255
     out["mask"] = encoded["mask"].to(torch.float32)
     return out
+
+
+@cache
+def _source_digest() -> str:
+    """A digest of the source of every module the generation runs (the cache key's part that
+    follows the code: an edit of any of them regenerates the caches)."""
+    import ttp.geometry as geometry
+    import ttp.render as render
+
+    from . import template as template_module
+
+    files = [Path(__file__), Path(appearance.__file__), Path(template_module.__file__)]
+    for package in (geometry, render):
+        files += sorted(Path(package.__file__).parent.glob("*.py"))
+    h = hashlib.sha1()
+    for file in files:
+        h.update(file.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _tensor_digest(template: CategoryTemplate) -> str:

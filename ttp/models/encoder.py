@@ -123,10 +123,31 @@ class ResNet18Encoder(nn.Module):
                 f"unexpected {unexpected[:3]})"
             )
 
+    @property
+    def width(self) -> int:
+        """The trunk's base width (``layer1``'s channels; ``layerK`` has ``2^(K-1)`` times it)."""
+        return self.trunk["conv1"].out_channels
+
+    def trunk_features(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The trunk's maps: ``"layer1"`` ... ``"layer4"``, strides 4, 8, 16 and 32.
+
+        Args:
+            image: (B, 3, H, W) images in [0, 1].
+
+        Returns:
+            The maps by layer name, ``(B, 2^(K-1) width, H / 2^(K+1), W / 2^(K+1))``.
+        """
+        check_tensor(image, "image", (None, 3, None, None))
+        # contiguous (NCHW): oneDNN's CPU convolutions on channels-last inputs with few
+        # channels corrupt the heap with one thread (torch 2.13; tests/models/test_encoder.py)
+        x = ((image - self.mean) / self.std).contiguous()
+        for name in ("conv1", "bn1", "relu", "maxpool"):
+            x = self.trunk[name](x)
+        features = {}
+        for name in ("layer1", "layer2", "layer3", "layer4"):
+            x = features[name] = self.trunk[name](x)
+        return features
+
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) images in [0, 1] -> (B, out_channels, output_size, output_size)."""
-        check_tensor(image, "image", (None, 3, None, None))
-        x = (image - self.mean) / self.std
-        for name in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"):
-            x = self.trunk[name](x)
-        return self.reduce(x)
+        return self.reduce(self.trunk_features(image)["layer4"])
