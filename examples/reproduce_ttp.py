@@ -7,30 +7,47 @@ field's protocols (``ttp.metrics``), in the layout of the paper's tables:
 
 - Table 1: ``ttp_kp``, ``ttp_nokp``, ``ttp_rigid_kp``, ``ttp_rigid_nokp``, ``cmr_kp``, ``cmr_nokp``
   (kp: trained with keypoint supervision) on mask IoU, PCK at 0.1 and 0.15, and the ground-truth
-  3D metrics the paper could not measure (rotation error, aligned vertex error);
-- Table 2: ``ttp_kp`` evaluated with 1 to 4 rounds of the paper's alternating solve at test time;
-- Table 3: ``ttp_kp`` trained with deformation bases of different sizes (K = 0 is the rigid one).
+  3D metrics the paper could not measure (rotation error, mean and median, aligned vertex
+  error); and two diagnostic rows: ``oracle_camera`` (the CMR model with the same encoder
+  trained with the ground-truth camera as well: what the budget can learn of the viewpoint)
+  and ``ttp_joint_kp`` (TTP trained with the library's joint solver instead of the paper's
+  alternation);
+- Table 2: ``ttp_kp`` evaluated with 1 to 4 rounds of the paper's alternating solve at test
+  time, and with the joint solver (no new training);
+- Table 3: ``ttp_kp`` trained with deformation bases of different sizes (K = 0 is
+  ``ttp_rigid_kp`` and K = ``--num-basis`` is ``ttp_kp``: only other sizes train anew).
 
 Usage::
 
-    python examples/reproduce_ttp.py --quick --out results/ttp_quick     # <= 10 min, 2 cores
-    python examples/reproduce_ttp.py --out results/ttp_full              # longer
+    python examples/reproduce_ttp.py --out results/ttp_quick            # quick: <= 10 min, 2 cores
+    python examples/reproduce_ttp.py --medium --out results/ttp_medium  # <= 60 min
+    python examples/reproduce_ttp.py --full --out results/ttp_full      # hours
     python examples/reproduce_ttp.py --template ../shared/data/templates/bird.obj \\
-        --keypoints ../shared/data/templates/bird_keypoints.json --quick
+        --keypoints ../shared/data/templates/bird_keypoints.json
+
+The trainings run ``--jobs`` at a time in worker processes (default: two on a machine with two
+or more cores, one torch thread each: a training step of these small models does not get
+faster with a second thread, two trainings side by side take the time of one).
 
 Writes to ``--out``: ``metrics.json``, ``results.md``, ``qualitative.png``, ``training.png``,
-``basis.png``, ``meshes/*.obj`` and each run's logs and checkpoints under ``runs/`` (a run that
-finds its checkpoint resumes it, so an interrupted job continues where it stopped).
+``basis.png``, ``rotation_errors.png``, ``meshes/*.obj`` and each run's logs, checkpoint and
+final model under ``runs/`` (a run that finds its checkpoint resumes it, so an interrupted job
+continues where it stopped). Every file is written atomically.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
+import os
+import platform
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import matplotlib
@@ -42,18 +59,36 @@ from tqdm.auto import tqdm
 
 from ttp.data import SyntheticCategory, bird_template, load_template
 from ttp.geometry import WeakPerspectiveCamera, so3_exp, vertex_normals
-from ttp.models.cmr import CMRBaseline
-from ttp.models.encoder import ResNet18Encoder
-from ttp.models.evaluation import evaluate
-from ttp.models.objective import LossWeights
-from ttp.models.reconstruction import canonical_view
-from ttp.models.trainer import TrainConfig, Trainer, seed_everything
-from ttp.models.ttp_model import TTP
+from ttp.models import (
+    TTP,
+    CMRBaseline,
+    LossWeights,
+    ResNet18Encoder,
+    TrainConfig,
+    Trainer,
+    atomic_save,
+    atomic_write_text,
+    canonical_view,
+    per_image_metrics,
+    seed_everything,
+    summarize,
+)
 from ttp.render import interpolate, project_mesh, rasterize
 from ttp.solvers import PoseDeformSolver
 
 METHODS = ("ttp_kp", "ttp_nokp", "ttp_rigid_kp", "ttp_rigid_nokp", "cmr_kp", "cmr_nokp")
-METRIC_NAMES = ("mask_iou", "pck_0.1", "pck_0.15", "rotation_error_deg", "vertex_error")
+DIAGNOSTICS = ("oracle_camera", "ttp_joint_kp")
+METRIC_NAMES = (
+    "mask_iou",
+    "pck_0.1",
+    "pck_0.15",
+    "rotation_error_deg",
+    "rotation_error_median_deg",
+    "vertex_error",
+)
+MODES = ("tiny", "quick", "medium", "full")
+#: the TTP head of the tables (see docs/reproduce_ttp.rst for both)
+DEFAULT_HEAD = "linear"
 
 #: sizes of each mode; "tiny" is for the test suite (seconds, numbers meaningless)
 PRESETS = {
@@ -64,19 +99,35 @@ PRESETS = {
         test_size=16,
         steps=4,
         rigid_steps=2,
+        diagnostic_steps=2,
         batch_size=8,
         width=4,
         num_basis=4,
-        basis_sizes=(0, 2),
+        basis_sizes=(0, 2, 4),
         render_size=16,
     ),
     "quick": dict(
         subdivisions=2,
         image_size=64,
-        train_size=1024,
+        train_size=4096,
         test_size=200,
-        steps=140,
-        rigid_steps=40,
+        steps=600,
+        rigid_steps=200,
+        diagnostic_steps=300,
+        batch_size=16,
+        width=16,
+        num_basis=8,
+        basis_sizes=(0, 8),
+        render_size=32,
+    ),
+    "medium": dict(
+        subdivisions=2,
+        image_size=64,
+        train_size=16384,
+        test_size=500,
+        steps=4000,
+        rigid_steps=1000,
+        diagnostic_steps=2000,
         batch_size=16,
         width=16,
         num_basis=8,
@@ -90,6 +141,7 @@ PRESETS = {
         test_size=1000,
         steps=3000,
         rigid_steps=1000,
+        diagnostic_steps=3000,
         batch_size=32,
         width=32,
         num_basis=16,
@@ -99,34 +151,75 @@ PRESETS = {
 }
 
 
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One training: its name (its folder under ``runs/``), method, basis size and steps."""
+
+    name: str
+    method: str
+    num_basis: int
+    steps: int
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     mode = parser.add_mutually_exclusive_group()
-    mode.add_argument("--quick", action="store_true", help="the <= 10 minute run")
+    mode.add_argument("--quick", action="store_true", help="the <= 10 minute run (default)")
     mode.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
-    mode.add_argument("--full", action="store_true", help="the long run (the default)")
+    mode.add_argument("--medium", action="store_true", help="the <= 60 minute run")
+    mode.add_argument("--full", action="store_true", help="the long run (hours on a CPU)")
     parser.add_argument("--out", type=Path, default=None, help="output directory")
     parser.add_argument("--template", type=Path, default=None, help="a mesh instead of the bird")
     parser.add_argument("--keypoints", type=Path, default=None, help="its keypoint json")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None, help="torch threads")
-    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--jobs", type=int, default=None, help="trainings at once")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads per training")
+    parser.add_argument(
+        "--head",
+        choices=("linear", "soft_argmax"),
+        default=None,
+        help="TTP's head: the paper's linear layer or a spatial soft-argmax (mode default)",
+    )
+    parser.add_argument("--methods", nargs="+", choices=METHODS + DIAGNOSTICS, default=None)
     parser.add_argument("--no-figures", action="store_true")
     for key, value in PRESETS["quick"].items():  # every preset size can be overridden
         nargs = "+" if isinstance(value, tuple) else None
         parser.add_argument(f"--{key.replace('_', '-')}", type=int, nargs=nargs, default=None)
     args = parser.parse_args(argv)
-    args.mode = "tiny" if args.tiny else "quick" if args.quick else "full"
+    args.mode = next((m for m in MODES if getattr(args, m)), "quick")
     for key, value in PRESETS[args.mode].items():
         if getattr(args, key) is None:
             setattr(args, key, value)
     args.basis_sizes = tuple(args.basis_sizes)
+    if args.methods is None:
+        args.methods = list(METHODS + DIAGNOSTICS)
+    if args.head is None:
+        args.head = DEFAULT_HEAD
+    if args.jobs is None:
+        args.jobs = 2 if (os.cpu_count() or 1) >= 2 else 1
+    if args.jobs < 1:
+        parser.error(f"--jobs: expected a positive int, got {args.jobs}")
+    if args.threads is None:
+        args.threads = 1 if args.jobs > 1 else torch.get_num_threads()
     if args.out is None:
         args.out = Path("results") / f"reproduce_ttp_{args.mode}"
+    _check_writable(parser, args.out)
     return args
 
 
-def make_data(args: argparse.Namespace) -> tuple[object, SyntheticCategory, SyntheticCategory]:
+def _check_writable(parser: argparse.ArgumentParser, out: Path) -> None:
+    """Fail before any work when ``--out`` cannot be created or written."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        parser.error(f"--out: {out} is not a writable directory ({error.strerror or error})")
+
+
+def make_data(args: argparse.Namespace, *, progress: bool = False):
+    """(template, train split, test split), cached under ``--out/data``."""
     if args.template is not None:
         template = load_template(args.template, args.keypoints)
     else:
@@ -136,46 +229,82 @@ def make_data(args: argparse.Namespace) -> tuple[object, SyntheticCategory, Synt
         template=template,
         seed=args.seed,
         cache_dir=args.out / "data",
-        progress=True,
+        progress=progress,
+        num_workers=args.jobs if progress else 0,
     )
     train = SyntheticCategory("train", size=args.train_size, **common)
     test = SyntheticCategory("test", size=args.test_size, **common)
     return train.template, train, test
 
 
-def build_model(name: str, template, args: argparse.Namespace, num_basis: int | None = None):
+def plan_runs(args: argparse.Namespace) -> list[Run]:
+    """The trainings the chosen methods need, the longest first (for the worker pool)."""
+    runs = []
+    for method in args.methods:
+        steps = args.diagnostic_steps if method in DIAGNOSTICS else args.steps
+        k = 0 if "rigid" in method or method.startswith(("cmr", "oracle")) else args.num_basis
+        runs.append(Run(method, method, k, steps))
+    if "ttp_kp" in args.methods:
+        shared = {0: "ttp_rigid_kp", args.num_basis: "ttp_kp"}
+        for k in args.basis_sizes:
+            if shared.get(k) not in args.methods:
+                runs.append(Run(f"ttp_kp_basis{k}", "ttp_kp", k, args.steps))
+    cost = {"cmr": 0.5, "oracle": 0.5}  # a CMR step costs about half a TTP step
+    return sorted(runs, key=lambda r: -r.steps * cost.get(r.method.split("_")[0], 1.0))
+
+
+def build_model(run: Run, template, args: argparse.Namespace):
     encoder = ResNet18Encoder(width=args.width)
-    if name.startswith("cmr"):
+    if run.method.startswith(("cmr", "oracle")):
         return CMRBaseline(template.verts, template.faces, encoder=encoder)
-    rigid = "rigid" in name
-    k = 0 if rigid else (args.num_basis if num_basis is None else num_basis)
-    return TTP(template.verts, template.faces, num_basis=k, encoder=encoder)
+    solver = None  # the paper's alternation, TTP's default
+    if run.method == "ttp_joint_kp":
+        solver = PoseDeformSolver(gamma=1e-2, method="joint", check_values=False)
+    return TTP(
+        template.verts,
+        template.faces,
+        num_basis=run.num_basis,
+        encoder=encoder,
+        solver=solver,
+        head=args.head,
+    )
 
 
-def train_and_evaluate(run: str, method: str, template, train, test, args, num_basis=None):
-    """Train one model (or resume it) and evaluate it; returns (model, metrics, seconds)."""
-    seed_everything(args.seed)
-    model = build_model(method, template, args, num_basis)
-    keypoints = method.endswith("_kp")
-    rigid = "rigid" in method or num_basis == 0
+def train_config(run: Run, args: argparse.Namespace) -> TrainConfig:
+    keypoints = run.method.endswith("_kp") or run.method == "oracle_camera"
+    rigid = run.num_basis == 0 and not run.method.startswith(("cmr", "oracle"))
+    rigid_steps = round(run.steps * args.rigid_steps / args.steps)
     sizes = dict(
-        steps=args.steps,
-        rigid_steps=args.steps if rigid else args.rigid_steps,
+        steps=run.steps,
+        rigid_steps=run.steps if rigid else min(rigid_steps, run.steps),
         batch_size=args.batch_size,
         render_size=args.render_size,
         seed=args.seed,
-        checkpoint_every=max(args.steps // 4, 1),
+        checkpoint_every=max(run.steps // 4, 1),
+        progress=False,
     )
     if args.mode == "full":  # the original recipe's weights
         weights = LossWeights() if keypoints else LossWeights.without_keypoints()
         config = TrainConfig(weights=weights, **sizes)
-    else:  # the weights measured for runs of a few hundred steps (see TrainConfig.quick)
+    else:  # the recipe measured for CPU runs of minutes (see TrainConfig.quick)
         config = TrainConfig.quick(keypoints=keypoints, **sizes)
+    if run.method == "oracle_camera":
+        config = config.replace(weights=dataclasses.replace(config.weights, camera=1.0))
+    return config
+
+
+def train_run(run: Run, args: argparse.Namespace) -> dict[str, object]:
+    """Train one run (or resume it), save its model, evaluate it: the job of a worker."""
+    torch.set_num_threads(args.threads)
+    template, train, test = make_data(args)
+    seed_everything(args.seed)
+    model = build_model(run, template, args)
+    folder = args.out / "runs" / run.name
     trainer = Trainer(
         model,
         train,
-        config,
-        output_dir=args.out / "runs" / run,
+        train_config(run, args),
+        output_dir=folder,
         keypoint_matrix=template.keypoints,
         keypoint_flip=template.keypoint_flip,
     )
@@ -183,8 +312,36 @@ def train_and_evaluate(run: str, method: str, template, train, test, args, num_b
     trainer.fit()
     trainer.close()
     seconds = time.perf_counter() - start
-    metrics = evaluate(model, test, keypoint_matrix=template.keypoints)
-    return model, metrics, seconds
+    atomic_save(model.state_dict(), folder / "model.pt")
+    values = per_image_metrics(model, test, keypoint_matrix=template.keypoints)
+    return {"run": run, "values": values, "seconds": seconds}
+
+
+def load_model(run: Run, template, args: argparse.Namespace):
+    model = build_model(run, template, args)
+    state = torch.load(args.out / "runs" / run.name / "model.pt", weights_only=True)
+    model.load_state_dict(state)
+    return model.eval()
+
+
+def run_all(runs: list[Run], args: argparse.Namespace) -> list[dict[str, object]]:
+    """Every run, ``args.jobs`` at a time (in this process when one)."""
+    bar = tqdm(total=len(runs), desc="trainings", unit="run")
+    results = []
+    with bar:
+        if args.jobs == 1:
+            for run in runs:
+                bar.set_postfix_str(run.name)
+                results.append(train_run(run, args))
+                bar.update(1)
+            return results
+        with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(train_run, run, args) for run in runs]
+            for future in futures:
+                results.append(future.result())
+                bar.set_postfix_str(results[-1]["run"].name)
+                bar.update(1)
+    return results
 
 
 def shaded(verts: torch.Tensor, faces: torch.Tensor, camera: WeakPerspectiveCamera, size: int):
@@ -235,8 +392,7 @@ def qualitative_figure(model, template, test, path: Path, count: int = 4) -> Non
         visibility = out.visibility[i] if out.visibility is not None else torch.ones(pix.shape[1])
         axes[i, 1].scatter(pix[i, :, 0], pix[i, :, 1], s=2, c=visibility, cmap="viridis")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 @torch.no_grad()
@@ -262,8 +418,7 @@ def basis_figure(model, template, path: Path, modes: int = 4, size: int = 96) ->
             axes[k, j].set_axis_off()
             axes[k, j].set_title(f"mode {k}: {'-0+'[j]}", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def training_figure(runs: Path, methods: list[str], path: Path) -> None:
@@ -279,24 +434,54 @@ def training_figure(runs: Path, methods: list[str], path: Path) -> None:
     ax.set_yscale("log")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
+
+
+def save_figure(fig, path: Path) -> None:
+    """``fig.savefig`` through a temporary file and a rename (never a half-written PNG)."""
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if tmp.exists():
+            tmp.unlink()
+
+
+def rotation_figure(errors: dict[str, torch.Tensor], path: Path) -> None:
+    """One histogram of the test rotation errors per method."""
+    columns = 4
+    rows = math.ceil(len(errors) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(2.6 * columns, 2.0 * rows), squeeze=False)
+    bins = torch.linspace(0, 180, 19).tolist()
+    for ax, (name, values) in zip(axes.flat, errors.items(), strict=False):
+        ax.hist(values.tolist(), bins=bins, color="tab:blue")
+        ax.set_title(f"{name}: median {float(values.median()):.0f} deg", fontsize=8)
+        ax.set_xticks([0, 45, 90, 135, 180])
+        ax.tick_params(labelsize=7)
+    for ax in axes.flat[len(errors) :]:
+        ax.set_axis_off()
+    fig.supxlabel("test rotation error (degrees)", fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
 
 
 def write_obj(path: Path, verts: torch.Tensor, faces: torch.Tensor) -> None:
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts.tolist()]
     lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces.tolist()]
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write_text("\n".join(lines) + "\n", path)
 
 
 def _cell(metrics: dict, key: str) -> str:
     value = metrics.get(key)
-    return "-" if value is None else f"{value:.3f}"
+    return "-" if value is None else f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}"
 
 
 def metric_table(title: str, labels: list[str], rows: dict[str, dict]) -> list[str]:
     """A markdown table: one row per entry of ``rows``, the label columns then the metrics."""
-    lines = [f"## {title}", "", "| " + " | ".join([*labels, *METRIC_NAMES]) + " |"]
+    names = [n.replace("rotation_error", "rot").replace("_deg", "") for n in METRIC_NAMES]
+    lines = [f"## {title}", "", "| " + " | ".join([*labels, *names]) + " |"]
     lines.append("|" + "---|" * (len(labels) + len(METRIC_NAMES)))
     for label, metrics in rows.items():
         cells = [label, *(_cell(metrics, k) for k in METRIC_NAMES)]
@@ -311,19 +496,23 @@ def results_markdown(report: dict) -> str:
         for name, m in ((n, report["methods"].get(n)) for n in METHODS)
         if m is not None
     }
+    labels = {"oracle_camera": "oracle camera | yes", "ttp_joint_kp": "TTP, joint solver | yes"}
+    table1.update({labels[n]: report["methods"][n] for n in DIAGNOSTICS if n in report["methods"]})
+    config = report["config"]
     lines = ["# TTP reproduction on the synthetic bird category", ""]
-    lines += [f"Mode `{report['config']['mode']}`; {report['config']['summary']}.", ""]
+    lines += [f"Mode `{config['mode']}`, seed {config['seed']}; {config['summary']}.", ""]
     lines += metric_table("Table 1: TTP against the CMR baseline", ["method", "keypoints"], table1)
     lines += [
-        "Mask IoU and PCK are the CUB/CMR protocols; rotation error (degrees) and vertex "
-        "error (after similarity alignment, in units of the template's RMS radius) use "
-        "the ground truth the paper could not measure. Higher is better for the first "
-        "three, lower for the last two.",
+        "Mask IoU and PCK are the CUB/CMR protocols; rotation error (degrees, mean and "
+        "median) and vertex error (after similarity alignment, in units of the template's "
+        "RMS radius) use the ground truth the paper could not measure. Higher is better for "
+        "the first three, lower for the last three. The last two rows are diagnostics, "
+        f"trained for {config['diagnostic_steps']} steps.",
         "",
     ]
     if report["iterations"]:
-        title = "Table 2: solver iterations at test time (`ttp_kp`)"
-        lines += metric_table(title, ["iterations"], report["iterations"])
+        title = "Table 2: the solve at test time (`ttp_kp`; rounds of the alternation, joint)"
+        lines += metric_table(title, ["solver"], report["iterations"])
     if report["basis"]:
         title = "Table 3: size of the deformation basis (keypoints on)"
         lines += metric_table(title, ["K"], report["basis"])
@@ -332,69 +521,88 @@ def results_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def test_time_table(model, test, template) -> dict[str, dict]:
+    """Table 2: the trained ``ttp_kp`` with 1 to 4 rounds of the alternation, and joint."""
+    rows = {}
+    gamma = model.solver.gamma
+    solvers = {
+        f"alternate, {n} round{'s' if n > 1 else ''}": PoseDeformSolver(
+            n_iters=n, gamma=gamma, method="alternate", check_values=False
+        )
+        for n in range(1, 5)
+    }
+    solvers["joint"] = PoseDeformSolver(gamma=gamma, method="joint", check_values=False)
+    for label, solver in tqdm(solvers.items(), desc="test-time solves"):
+        values = per_image_metrics(model, test, keypoint_matrix=template.keypoints, solver=solver)
+        rows[label] = summarize(values)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    template, train, test = make_data(args)
-    report: dict = {"methods": {}, "iterations": {}, "basis": {}, "seconds": {}}
-    models = {}
-    runs = tqdm(args.methods, desc="methods", unit="run")
-    for method in runs:
-        runs.set_postfix_str(method)
-        model, metrics, seconds = train_and_evaluate(method, method, template, train, test, args)
-        report["methods"][method] = metrics
-        report["seconds"][method] = seconds
-        models[method] = model
+    torch.set_num_threads(max(args.threads * args.jobs, 1))
+    template, _, test = make_data(args, progress=True)  # renders the caches once, in parallel
+    runs = plan_runs(args)
+    results = run_all(runs, args)
 
-    if "ttp_kp" in models:
-        main_model = models["ttp_kp"]
-        for n in tqdm(range(1, 5), desc="test-time iterations"):
-            solver = PoseDeformSolver(
-                n_iters=n, gamma=main_model.solver.gamma, method="alternate", check_values=False
-            )
-            report["iterations"][str(n)] = evaluate(
-                main_model, test, keypoint_matrix=template.keypoints, solver=solver
-            )
-        for k in tqdm(args.basis_sizes, desc="basis sizes"):
-            if k == 0 and "ttp_rigid_kp" in report["methods"]:
-                report["basis"]["0"] = report["methods"]["ttp_rigid_kp"]
-            elif k == args.num_basis:
-                report["basis"][str(k)] = report["methods"]["ttp_kp"]
-            else:
-                _, metrics, seconds = train_and_evaluate(
-                    f"ttp_kp_basis{k}", "ttp_kp", template, train, test, args, num_basis=k
-                )
-                report["basis"][str(k)] = metrics
-                report["seconds"][f"ttp_kp_basis{k}"] = seconds
+    report: dict = {"methods": {}, "iterations": {}, "basis": {}, "seconds": {}}
+    by_name = {r["run"].name: r for r in results}
+    for result in results:
+        run = result["run"]
+        report["seconds"][run.name] = result["seconds"]
+        if run.name == run.method:
+            report["methods"][run.name] = summarize(result["values"])
+    if "ttp_kp" in by_name:
+        shared = {0: "ttp_rigid_kp", args.num_basis: "ttp_kp"}
+        for k in args.basis_sizes:
+            name = shared.get(k) if shared.get(k) in by_name else f"ttp_kp_basis{k}"
+            report["basis"][str(k)] = summarize(by_name[name]["values"])
+        main_model = load_model(by_name["ttp_kp"]["run"], template, args)
+        report["iterations"] = test_time_table(main_model, test, template)
 
     summary = (
         f"{len(template.verts)}-vertex template, {args.image_size} px, {args.train_size} training "
         f"and {args.test_size} test images, {args.steps} steps ({args.rigid_steps} rigid) of "
-        f"batch {args.batch_size}, encoder width {args.width}, K = {args.num_basis}"
+        f"batch {args.batch_size}, encoder width {args.width}, TTP head {args.head}, "
+        f"K = {args.num_basis}"
     )
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    report["config"] = {**config, "summary": summary, "torch_threads": torch.get_num_threads()}
-    report["seconds"]["total"] = time.perf_counter() - start
-    (args.out / "metrics.json").write_text(json.dumps(report, indent=2, default=list) + "\n")
-    (args.out / "results.md").write_text(results_markdown(report))
-
+    report["config"] = {**config, "summary": summary}
+    report["mode"] = args.mode
+    report["seed"] = args.seed
+    report["machine"] = {
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "jobs": args.jobs,
+        "threads_per_job": args.threads,
+        "torch": torch.__version__,
+    }
     meshes = args.out / "meshes"
     meshes.mkdir(exist_ok=True)
-    if models:
-        name = "ttp_kp" if "ttp_kp" in models else next(iter(models))
+    if results:
+        name = "ttp_kp" if "ttp_kp" in by_name else results[0]["run"].name
+        model = load_model(by_name[name]["run"], template, args)
         with torch.no_grad():
-            models[name].eval()
-            out = models[name](test.batch(list(range(4)))["image"])
+            out = model(test.batch(list(range(4)))["image"])
         for i in range(4):
             write_obj(meshes / f"{name}_test{i}.obj", out.vertices[i], template.faces)
         write_obj(meshes / "template.obj", template.verts, template.faces)
         if not args.no_figures:
-            qualitative_figure(models[name], template, test, args.out / "qualitative.png")
-            basis_figure(models[name], template, args.out / "basis.png")
-            training_figure(args.out / "runs", list(models), args.out / "training.png")
+            qualitative_figure(model, template, test, args.out / "qualitative.png")
+            basis_figure(model, template, args.out / "basis.png")
+            names = [r["run"].name for r in results]
+            training_figure(args.out / "runs", names, args.out / "training.png")
+            errors = {
+                n: report_values["rotation_error_deg"]
+                for n, report_values in ((n, by_name[n]["values"]) for n in names)
+                if "rotation_error_deg" in report_values
+            }
+            rotation_figure(errors, args.out / "rotation_errors.png")
+    report["seconds"]["total"] = time.perf_counter() - start
+    report["wall_seconds"] = report["seconds"]["total"]
+    atomic_write_text(json.dumps(report, indent=2, default=list) + "\n", args.out / "metrics.json")
+    atomic_write_text(results_markdown(report), args.out / "results.md")
     print(results_markdown(report))
     print(f"wrote {args.out} in {report['seconds']['total']:.0f} s")
     return 0

@@ -41,20 +41,50 @@ def test_reproduce_ttp_tiny(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr[-3000:]
     report = json.loads((out / "metrics.json").read_text())
     expected = {"ttp_kp", "ttp_nokp", "ttp_rigid_kp", "ttp_rigid_nokp", "cmr_kp", "cmr_nokp"}
-    assert set(report["methods"]) == expected
+    assert set(report["methods"]) == expected | {"oracle_camera", "ttp_joint_kp"}
     keys = {"mask_iou", "pck_0.1", "pck_0.15", "rotation_error_deg", "vertex_error"}
+    keys |= {"rotation_error_median_deg"}
     for metrics in (*report["methods"].values(), *report["iterations"].values()):
         assert keys <= set(metrics)
         assert 0 <= metrics["mask_iou"] <= 1 and 0 <= metrics["pck_0.1"] <= metrics["pck_0.15"] <= 1
-    assert sorted(report["iterations"]) == ["1", "2", "3", "4"]
-    assert sorted(report["basis"]) == ["0", "2"]
+        assert 0 <= metrics["rotation_error_median_deg"] <= 180
+    rounds = [f"alternate, {n} round{'s' if n > 1 else ''}" for n in range(1, 5)]
+    assert list(report["iterations"]) == [*rounds, "joint"]
+    # K = 0 and K = 4 are the rigid and the main run; only K = 2 trains anew
+    assert sorted(report["basis"]) == ["0", "2", "4"]
+    assert report["basis"]["4"] == report["methods"]["ttp_kp"]
+    assert report["basis"]["0"] == report["methods"]["ttp_rigid_kp"]
+    assert "ttp_kp_basis2" in report["seconds"] and "ttp_kp_basis4" not in report["seconds"]
+    assert report["mode"] == "tiny" and report["seed"] == 0 and report["wall_seconds"] > 0
     results = (out / "results.md").read_text()
-    for table in ("Table 1", "Table 2", "Table 3"):
+    for table in ("Table 1", "Table 2", "Table 3", "oracle camera", "joint solver"):
         assert table in results
-    for figure in ("qualitative.png", "training.png", "basis.png"):
+    for figure in ("qualitative.png", "training.png", "basis.png", "rotation_errors.png"):
         assert (out / figure).stat().st_size > 0
     obj = (out / "meshes" / "ttp_kp_test0.obj").read_text().splitlines()
     # the tiny preset's template is the bird on a once-subdivided icosahedron
     assert sum(line.startswith("v ") for line in obj) == 42
     assert sum(line.startswith("f ") for line in obj) == 80
     assert (out / "runs" / "ttp_kp" / "log.csv").is_file()
+    assert (out / "runs" / "ttp_kp" / "model.pt").is_file()
+    assert not list(out.rglob("*.tmp*")), "a temporary file was left behind"
+
+
+def test_reproduce_ttp_reports_an_unwritable_out_first(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "examples" / "reproduce_ttp.py"),
+            "--tiny",
+            "--out",
+            str(blocker / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    assert "--out" in result.stderr and "not a writable directory" in result.stderr
+    assert "rendering" not in result.stderr  # reported before any work

@@ -96,6 +96,8 @@ def tiny_dataset(size: int = 8, image_size: int = 16, seed: int = 0) -> TinyData
             "keypoint_visibility": torch.ones(size, len(KEYPOINT_VERTICES), dtype=torch.bool),
             "bbox": bbox,
             "rotation": rotation,
+            "translation": translation,
+            "scale": scale,
             "vertices": shapes,
             "index": torch.arange(size),
         }

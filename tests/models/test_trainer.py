@@ -8,6 +8,7 @@ equivariance matrices; ``ttp.metrics`` for the evaluation.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 
@@ -18,7 +19,7 @@ from model_builders import keypoint_matrix, tiny_dataset, tiny_model
 from ttp.losses import warp_affine_ndc
 from ttp.metrics import aligned_vertex_error, rotation_error
 from ttp.models._runtime import atomic_save, rng_state, seed_everything, set_rng_state
-from ttp.models.evaluation import METRICS, evaluate
+from ttp.models.evaluation import METRICS, evaluate, per_image_metrics, summarize
 from ttp.models.objective import (
     EquivarianceWarps,
     LossWeights,
@@ -158,7 +159,8 @@ def test_objective_terms_and_total(data) -> None:
     )
     warps = random_affine_matrices(6, 16, 16, generator=torch.Generator().manual_seed(0))
     total, terms = objective(batch, deform=True, warps=warps)
-    expected = set(LossWeights().as_dict()) - {"texture_ssim"}
+    off_by_default = {"texture_ssim", "point_keypoints", "camera"}
+    expected = set(LossWeights().as_dict()) - off_by_default
     assert set(terms) == expected | {"converged"}
     w = LossWeights()
     weighted = sum(getattr(w, k) * v for k, v in terms.items() if k != "converged")
@@ -187,6 +189,61 @@ def test_objective_terms_match_the_losses(data) -> None:
         terms["chamfer_consistency"],
         chamfer_consistency_loss(out.points2d, field(batch["mask"])),
     )
+
+
+def test_point_keypoint_and_camera_terms(data) -> None:
+    from ttp.data import camera_from_batch
+    from ttp.losses import camera_loss, keypoint_reprojection_loss
+
+    model = tiny_model("ttp")
+    batch = data.batch([0, 1])
+    only = {k: 0.0 for k in LossWeights().as_dict()}
+    weights = LossWeights(**{**only, "point_keypoints": 2.0, "camera": 3.0})
+    objective = TrainingObjective(model, weights, keypoint_matrix=keypoint_matrix())
+    total, terms = objective(batch)
+    assert set(terms) == {"point_keypoints", "camera", "converged"}
+    out = model(batch["image"])
+    visibility = batch["keypoint_visibility"].float()
+    expected = keypoint_reprojection_loss(
+        out.points2d, batch["keypoints"], keypoint_matrix(), visibility
+    )
+    torch.testing.assert_close(terms["point_keypoints"], expected)
+    torch.testing.assert_close(terms["camera"], camera_loss(out.camera, camera_from_batch(batch)))
+    torch.testing.assert_close(total, 2.0 * terms["point_keypoints"] + 3.0 * terms["camera"])
+    total.backward()
+    assert model.head.weight.grad.abs().sum() > 0
+    # CMR regresses no points: the point term is skipped, the camera term is not
+    _, cmr_terms = TrainingObjective(tiny_model("cmr"), weights, keypoint_matrix=keypoint_matrix())(
+        batch
+    )
+    assert set(cmr_terms) == {"camera", "converged"}
+    with pytest.raises(ValueError, match="ground-truth camera"):
+        objective({k: v for k, v in batch.items() if k != "rotation"})
+
+
+def test_learning_rate_schedules() -> None:
+    constant = TrainConfig(steps=100)
+    assert all(constant.lr_factor(s) == 1.0 for s in (0, 50, 99))
+    cosine = TrainConfig(steps=100, schedule="cosine", warmup_steps=10)
+    assert cosine.lr_factor(0) == pytest.approx(0.1) and cosine.lr_factor(9) == pytest.approx(1)
+    assert cosine.lr_factor(10) == pytest.approx(1.0)
+    assert cosine.lr_factor(55) == pytest.approx(0.5)
+    assert cosine.lr_factor(100) == pytest.approx(0.0, abs=1e-12)
+    factors = [cosine.lr_factor(s) for s in range(10, 100)]
+    assert all(a >= b for a, b in itertools.pairwise(factors))
+    with pytest.raises(ValueError, match="schedule"):
+        TrainConfig(schedule="linear")
+
+
+def test_cosine_schedule_sets_the_optimizer_rates(data) -> None:
+    config = _config().replace(schedule="cosine", warmup_steps=1, lr=1e-2, shape_lr=1e-3)
+    trainer = _trainer(data, config, None)
+    trainer.train_step()
+    rates = [group["lr"] for group in trainer.optimizer.param_groups]
+    assert rates == pytest.approx([1e-2 * config.lr_factor(0), 1e-3 * config.lr_factor(0)])
+    trainer.train_step()
+    rates = [group["lr"] for group in trainer.optimizer.param_groups]
+    assert rates == pytest.approx([1e-2 * config.lr_factor(1), 1e-3 * config.lr_factor(1)])
 
 
 def test_objective_for_cmr_and_errors(data) -> None:
@@ -337,8 +394,12 @@ def test_evaluate_metrics_against_the_metrics(data) -> None:
     batch = data.batch(list(range(8)))
     with torch.no_grad():
         out = model(batch["image"])
-    expected_rot = rotation_error(out.camera.rotation, batch["rotation"]).mean()
-    assert result["rotation_error_deg"] == pytest.approx(float(expected_rot), rel=1e-5)
+    errors = rotation_error(out.camera.rotation, batch["rotation"])
+    assert result["rotation_error_deg"] == pytest.approx(float(errors.mean()), rel=1e-5)
+    assert result["rotation_error_median_deg"] == pytest.approx(float(errors.median()), rel=1e-5)
+    values = per_image_metrics(model, data, keypoint_matrix=keypoint_matrix(), batch_size=5)
+    assert values["rotation_error_deg"].shape == (8,) and values["mask_iou"].shape == (8,)
+    assert summarize(values) == pytest.approx(result, rel=1e-6)
     expected_v = aligned_vertex_error(out.vertices, batch["vertices"], 1.0).mean()
     assert result["vertex_error"] == pytest.approx(float(expected_v), rel=1e-4)
     assert 0 <= result["mask_iou"] <= 1 and 0 <= result["pck_0.1"] <= result["pck_0.15"] <= 1
@@ -350,7 +411,12 @@ def test_evaluate_solver_swap_and_missing_ground_truth(data) -> None:
     solver = model.solver
     one = evaluate(model, data, solver=PoseDeformSolver(method="alternate", n_iters=1))
     assert model.solver is solver and model.training
-    assert set(one) == {"mask_iou", "rotation_error_deg", "vertex_error"}
+    assert set(one) == {
+        "mask_iou",
+        "rotation_error_deg",
+        "rotation_error_median_deg",
+        "vertex_error",
+    }
     images_only = [{"image": s["image"], "mask": s["mask"]} for s in (data[i] for i in range(4))]
     assert set(evaluate(model, images_only)) == {"mask_iou"}
     with pytest.raises(ValueError, match="solver: CMRBaseline has no solver"):

@@ -222,3 +222,57 @@ def test_fixed_template_is_a_buffer() -> None:
     )
     names = {n for n, _ in model.named_parameters()}
     assert "template" not in names and "template" in dict(model.named_buffers())
+
+
+def test_soft_argmax_head_starts_at_the_linear_heads_points() -> None:
+    verts, faces = tiny_mesh()
+    torch.manual_seed(0)
+    linear = TTP(verts, faces, num_basis=2, encoder=ResNet18Encoder(width=4))
+    spatial = TTP(verts, faces, num_basis=2, encoder=ResNet18Encoder(width=4), head="soft_argmax")
+    image = torch.rand(3, 3, 64, 64)
+    u_lin, _ = linear.regress(image)
+    u_sa, v_sa = spatial.regress(image)
+    assert u_sa.shape == u_lin.shape == (3, 42, 2) and v_sa.shape == (3, 42)
+    # both start near the template under the canonical view (the soft bumps shrink a little)
+    assert (u_sa - u_lin).abs().max() < 0.1  # both heads add small image-dependent terms
+    assert ((v_sa > 0) & (v_sa < 1)).all()
+    out = spatial(image)
+    (out.projected.square().sum() + out.visibility.sum()).backward()
+    head = spatial.head
+    grads = (head.maps.weight.grad, head.fuse[0].weight.grad, head.prior.grad)
+    assert all(g is not None and g.abs().sum() > 0 for g in grads)
+    assert spatial.encoder.trunk["layer2"][0].conv1.weight.grad.abs().sum() > 0
+
+
+def test_soft_argmax_head_points_follow_the_heatmaps() -> None:
+    from ttp.models.heads import SoftArgmaxPointHead
+
+    head = SoftArgmaxPointHead(4, torch.zeros(2, 2), grid=8)
+    with torch.no_grad():
+        head.prior.zero_()
+        head.prior[0, 1, 6] = 50.0  # a sharp peak at row 1, column 6
+    maps = {"layer2": torch.zeros(1, 8, 8, 8), "layer4": torch.zeros(1, 32, 2, 2)}
+    points, _ = head(maps)
+    centres = (2 * torch.arange(8) + 1) / 8 - 1
+    torch.testing.assert_close(
+        points[0, 0], torch.stack((centres[6], centres[1])), atol=1e-5, rtol=0
+    )
+    torch.testing.assert_close(points[0, 1], torch.zeros(2), atol=1e-6, rtol=0)  # uniform
+    # other map sizes are pooled to the lattice
+    maps = {"layer2": torch.rand(1, 8, 16, 16), "layer4": torch.rand(1, 32, 4, 4)}
+    assert head(maps)[0].shape == (1, 2, 2)
+
+
+def test_head_choice_is_checked() -> None:
+    verts, faces = tiny_mesh()
+    with pytest.raises(ValueError, match="head"):
+        TTP(verts, faces, encoder=ResNet18Encoder(width=4), head="mlp")
+
+    class Encoder(torch.nn.Module):
+        out_channels, output_size = 8, 1
+
+        def forward(self, image):
+            return image.mean((2, 3), keepdim=True).repeat(1, 3, 1, 1)[:, :8]
+
+    with pytest.raises(TypeError, match="ResNet18Encoder"):
+        TTP(verts, faces, encoder=Encoder(), head="soft_argmax")

@@ -14,6 +14,7 @@ so the losses work with any rasteriser. Image coordinates are NDC (DESIGN.md).
 - equivariance: :func:`random_affine_ndc` (with :class:`AffineWarp`, :func:`warp_affine_ndc`,
   :func:`pixel_matrix_to_ndc`), :func:`equivariance_loss`, :func:`camera_flip_loss`;
 - shape: :class:`ARAPLoss`, :func:`deformation_loss`;
+- camera: :func:`camera_loss` (supervision by ground-truth cameras, for oracle runs);
 - texture: :func:`texture_l1_loss`, :func:`texture_ssim_loss`, :func:`perceptual_loss`.
 
 Example:
@@ -27,6 +28,7 @@ Example:
 """
 
 from .arap import ARAPLoss
+from .camera import camera_loss
 from .correspondence import cycle_loss, keypoint_reprojection_loss, visibility_loss
 from .equivariance import (
     AffineWarp,
@@ -50,6 +52,7 @@ __all__ = [
     "ARAPLoss",
     "AffineWarp",
     "camera_flip_loss",
+    "camera_loss",
     "chamfer_consistency_loss",
     "chamfer_coverage_loss",
     "cycle_loss",

@@ -6,7 +6,10 @@
 - :class:`Trainer` with :class:`TrainConfig` and :class:`LossWeights`: the paper's two-stage
   training, exact resumption, and DistributedDataParallel under ``torchrun``;
   :func:`evaluate` gives the test metrics.
-- :class:`ResNet18Encoder`: the image encoder.
+- :class:`ResNet18Encoder`: the image encoder; :class:`SoftArgmaxPointHead`, TTP's optional
+  spatial head.
+- :func:`atomic_save`, :func:`atomic_write_text`: files written so that a killed process
+  leaves the old file or the new one, never half of one.
 
 - :class:`DeformableShapeModel`: a template and a deformation basis whose weak-perspective
   cameras and coefficients are solved per image by :class:`~ttp.solvers.PoseDeformSolver`.
@@ -22,9 +25,11 @@ Example:
     torch.Size([4, 2])
 """
 
+from ._runtime import atomic_save, atomic_write_text
 from .cmr import CMRBaseline
 from .encoder import ResNet18Encoder
-from .evaluation import METRICS, evaluate
+from .evaluation import METRICS, evaluate, per_image_metrics, summarize
+from .heads import SoftArgmaxPointHead
 from .objective import EquivarianceWarps, LossWeights, TrainingObjective, random_affine_matrices
 from .reconstruction import (
     MeshReconstructor,
@@ -60,19 +65,24 @@ __all__ = [
     "Renders",
     "ResNet18Encoder",
     "RigidFactorization",
+    "SoftArgmaxPointHead",
     "TrainConfig",
     "TrainResult",
     "Trainer",
     "TrainingObjective",
+    "atomic_save",
+    "atomic_write_text",
     "camera_frame_shapes",
     "canonical_view",
     "evaluate",
     "fit_shape_model",
     "object_frame_shapes",
+    "per_image_metrics",
     "random_affine_matrices",
     "render_reconstruction",
     "rigid_factorization",
     "seed_everything",
     "silhouette_sigma",
+    "summarize",
     "visible_vertices",
 ]

@@ -8,14 +8,16 @@ and a dataset with ground truth (``ttp.data.SyntheticCategory``):
 - ``"pck_0.1"``, ``"pck_0.15"``: CMR's keypoint PCK (:func:`~ttp.metrics.keypoint_pck`) of
   the projected template keypoints (``keypoint_matrix @ projected``), each error divided by
   ``max(bbox width, bbox height)``, macro-averaged over the keypoints of the whole split;
-- ``"rotation_error_deg"``: the mean geodesic angle (:func:`~ttp.metrics.rotation_error`)
-  between the predicted and the ground-truth camera rotations, degrees;
+- ``"rotation_error_deg"``, ``"rotation_error_median_deg"``: the mean and the median geodesic
+  angle (:func:`~ttp.metrics.rotation_error`) between the predicted and the ground-truth camera
+  rotations, degrees;
 - ``"vertex_error"``: the mean vertex distance to the ground truth after the best similarity
   alignment (:func:`~ttp.metrics.aligned_vertex_error`), in units of the template's RMS
   radius (1 for a normalised template).
 
 A metric whose ground truth the dataset does not carry (keypoints, ``"rotation"``,
-``"vertices"``) is left out of the result.
+``"vertices"``) is left out of the result. :func:`per_image_metrics` gives the per-image values
+behind them (for histograms), :func:`summarize` turns those into the metrics.
 """
 
 from __future__ import annotations
@@ -28,10 +30,17 @@ from ttp.metrics import aligned_vertex_error, keypoint_pck, mask_iou, rotation_e
 from .reconstruction import MeshReconstructor
 from .trainer import _collate
 
-__all__ = ["METRICS", "evaluate"]
+__all__ = ["METRICS", "evaluate", "per_image_metrics", "summarize"]
 
 #: the metrics of :func:`evaluate`, in order
-METRICS = ("mask_iou", "pck_0.1", "pck_0.15", "rotation_error_deg", "vertex_error")
+METRICS = (
+    "mask_iou",
+    "pck_0.1",
+    "pck_0.15",
+    "rotation_error_deg",
+    "rotation_error_median_deg",
+    "vertex_error",
+)
 PCK_THRESHOLDS = (0.1, 0.15)
 
 
@@ -51,7 +60,6 @@ def _bbox_size(batch: dict[str, torch.Tensor], mask: torch.Tensor) -> torch.Tens
     return torch.maximum(bbox[:, 2] - bbox[:, 0], bbox[:, 3] - bbox[:, 1])
 
 
-@torch.no_grad()
 def evaluate(
     model: MeshReconstructor,
     dataset: object,
@@ -100,7 +108,38 @@ def evaluate(
         >>> data = [{"image": torch.rand(3, 16, 16), "mask": torch.ones(16, 16),
         ...          "rotation": torch.eye(3), "vertices": verts}] * 3
         >>> sorted(evaluate(model, data, batch_size=2))
-        ['mask_iou', 'rotation_error_deg', 'vertex_error']
+        ['mask_iou', 'rotation_error_deg', 'rotation_error_median_deg', 'vertex_error']
+    """
+    values = per_image_metrics(
+        model,
+        dataset,
+        keypoint_matrix=keypoint_matrix,
+        batch_size=batch_size,
+        solver=solver,
+        unit=unit,
+        device=device,
+    )
+    return summarize(values)
+
+
+@torch.no_grad()
+def per_image_metrics(
+    model: MeshReconstructor,
+    dataset: object,
+    *,
+    keypoint_matrix: torch.Tensor | None = None,
+    batch_size: int = 64,
+    solver: torch.nn.Module | None = None,
+    unit: float | None = None,
+    device: torch.device | str | None = None,
+) -> dict[str, torch.Tensor]:
+    """The per-image values behind :func:`evaluate` (same arguments), float64 on the CPU.
+
+    Returns:
+        ``"mask_iou"``, ``"rotation_error_deg"`` and ``"vertex_error"`` as (M,) tensors over
+        the M images (those the dataset has the ground truth of), and for PCK the keypoints
+        ``"kp_pred"``, ``"kp_true"`` (M, P, 2), their visibilities ``"kp_vis"`` (M, P) and
+        normalisers ``"kp_norm"`` (M,).
     """
     if not isinstance(model, MeshReconstructor):
         raise TypeError(f"model: expected a TTP or CMRBaseline, got {type(model).__name__}")
@@ -154,15 +193,26 @@ def evaluate(
         if solver is not None:
             model.solver = original_solver
         model.train(training)
-    cat = {name: torch.cat(values) for name, values in collected.items()}
-    result = {"mask_iou": float(cat["mask_iou"].mean())}
-    if "kp_pred" in cat:
+    return {name: torch.cat(values) for name, values in collected.items()}
+
+
+def summarize(values: dict[str, torch.Tensor]) -> dict[str, float]:
+    """The metrics of :func:`evaluate` from the per-image values of :func:`per_image_metrics`."""
+    result = {"mask_iou": float(values["mask_iou"].mean())}
+    if "kp_pred" in values:
         pck = keypoint_pck(
-            cat["kp_pred"], cat["kp_true"], cat["kp_vis"], cat["kp_norm"], PCK_THRESHOLDS
+            values["kp_pred"],
+            values["kp_true"],
+            values["kp_vis"],
+            values["kp_norm"],
+            PCK_THRESHOLDS,
         )
         for threshold, value in zip(PCK_THRESHOLDS, pck.tolist(), strict=True):
             result[f"pck_{threshold}"] = value
-    for name in ("rotation_error_deg", "vertex_error"):
-        if name in cat:
-            result[name] = float(cat[name].mean())
+    if "rotation_error_deg" in values:
+        errors = values["rotation_error_deg"]
+        result["rotation_error_deg"] = float(errors.mean())
+        result["rotation_error_median_deg"] = float(errors.median())
+    if "vertex_error" in values:
+        result["vertex_error"] = float(values["vertex_error"].mean())
     return result

@@ -26,6 +26,8 @@ term                          weight     conversion from the TTP recipe
 ``texture``                   1          L1 here, LPIPS in TTP (no pretrained network offline)
 ``texture_ssim``              0          off (kornia SSIM, for runs that can afford it)
 ``keypoints``                 12         TTP's L1 averages coordinates and counts hidden points
+``point_keypoints``           0          not in TTP: the keypoint term on the regressed points
+``camera``                    0          not in TTP: supervision by the ground-truth camera
 ============================  =========  ==========================================================
 
 (*) At the converted 0.5 the visibility term held the pose back in short runs from scratch
@@ -51,6 +53,11 @@ The terms (each computed only when its weight is positive and what it needs is t
   :func:`~ttp.losses.texture_ssim_loss`) of the texture render against the image and of the
   mirrored texture against the flipped image, half each, on the object's mask;
 - ``keypoints``: :func:`~ttp.losses.keypoint_reprojection_loss` of the projected mesh;
+- ``point_keypoints``: the same loss of the regressed points :math:`K u` (TTP only): a direct
+  signal to the network that does not pass through the solve (off in the paper's recipe);
+- ``camera``: :func:`~ttp.losses.camera_loss` against the batch's ground-truth camera
+  (``"rotation"``, ``"translation"``, ``"scale"``; synthetic data only): an oracle, the upper
+  bound of what an encoder learns of the viewpoint in a given budget;
 - ``arap``: :class:`~ttp.losses.ARAPLoss` of the reconstruction against the initial template
   (normalised by N);
 - ``deformation``: :func:`~ttp.losses.deformation_loss` of the reconstruction against the
@@ -66,10 +73,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ttp.geometry import WeakPerspectiveCamera
 from ttp.geometry.validation import check_tensor
 from ttp.losses import (
     ARAPLoss,
     camera_flip_loss,
+    camera_loss,
     chamfer_consistency_loss,
     chamfer_coverage_loss,
     cycle_loss,
@@ -120,6 +129,8 @@ class LossWeights:
     texture: float = 1.0
     texture_ssim: float = 0.0
     keypoints: float = 12.0
+    point_keypoints: float = 0.0
+    camera: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -130,8 +141,8 @@ class LossWeights:
 
     @classmethod
     def without_keypoints(cls, **weights: float) -> LossWeights:
-        """The weights with ``keypoints=0`` (and any others given)."""
-        return cls(**{**weights, "keypoints": 0.0})
+        """The weights with ``keypoints=0`` and ``point_keypoints=0`` (and any others given)."""
+        return cls(**{**weights, "keypoints": 0.0, "point_keypoints": 0.0})
 
     def as_dict(self) -> dict[str, float]:
         """The weights by term name."""
@@ -225,6 +236,21 @@ def _flip_keypoints(
     flip = keypoint_flip.to(keypoints.device)
     mirrored = keypoints[:, flip] * keypoints.new_tensor([-1.0, 1.0])
     return mirrored, visibility[:, flip]
+
+
+def _ground_truth_camera(batch: dict[str, torch.Tensor]) -> WeakPerspectiveCamera:
+    missing = [k for k in ("rotation", "translation", "scale") if k not in batch]
+    if missing:
+        raise ValueError(f"batch: the camera term needs the ground-truth camera, missing {missing}")
+    return WeakPerspectiveCamera(batch["rotation"], batch["translation"], batch["scale"])
+
+
+def _concat_cameras(a: WeakPerspectiveCamera, b: WeakPerspectiveCamera) -> WeakPerspectiveCamera:
+    return WeakPerspectiveCamera(
+        torch.cat((a.rotation, b.rotation)),
+        torch.cat((a.translation, b.translation)),
+        torch.cat((a.scale, b.scale)),
+    )
 
 
 def _resize(x: torch.Tensor, size: int) -> torch.Tensor:
@@ -332,7 +358,8 @@ class TrainingObjective(nn.Module):
         check_tensor(mask, "mask", (batch_size, image.shape[-2], image.shape[-1]))
         mask = mask.to(image.dtype)
         field = batch.get("distance_field")
-        keypoints = batch.get("keypoints") if w.keypoints > 0 else None
+        wants_keypoints = w.keypoints > 0 or (w.point_keypoints > 0 and model.regresses_points)
+        keypoints = batch.get("keypoints") if wants_keypoints else None
         kp_visibility = None
         if keypoints is not None:
             if self.keypoint_matrix is None:
@@ -404,6 +431,11 @@ class TrainingObjective(nn.Module):
             warped = warp_affine_ndc(image, warps.to(image.dtype), padding_mode="border")
             points_warped = model.image_points(warped, deform=deform)
             terms["equivariance"] = equivariance_loss(points_warped, points.detach(), warps)
+        if w.camera > 0:
+            target = _ground_truth_camera(batch)
+            if flip:
+                target = _concat_cameras(target, target.mirror())
+            terms["camera"] = camera_loss(recon.camera, target)
         if flip:
             rotation = recon.camera.rotation
             terms["camera_flip"] = camera_flip_loss(rotation[batch_size:], rotation[:batch_size])
@@ -415,9 +447,13 @@ class TrainingObjective(nn.Module):
                 terms["texture"] = sum(0.5 * texture_l1_loss(r, x, m) for r, x, m in pairs)
             if w.texture_ssim > 0:
                 terms["texture_ssim"] = sum(0.5 * texture_ssim_loss(r, x, m) for r, x, m in pairs)
-        if keypoints is not None:
+        if keypoints is not None and w.keypoints > 0:
             terms["keypoints"] = keypoint_reprojection_loss(
                 recon.projected, keypoints.to(image.dtype), self.keypoint_matrix, kp_visibility
+            )
+        if keypoints is not None and w.point_keypoints > 0 and model.regresses_points:
+            terms["point_keypoints"] = keypoint_reprojection_loss(
+                points, keypoints.to(image.dtype), self.keypoint_matrix, kp_visibility
             )
         learned_template = isinstance(model.template, nn.Parameter)
         if w.arap > 0 and (deform or learned_template):

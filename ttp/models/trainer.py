@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -61,6 +62,7 @@ from .reconstruction import MeshReconstructor
 __all__ = ["TrainConfig", "TrainResult", "Trainer", "seed_everything"]
 
 BATCHNORM = ("local", "sync", "frozen")
+SCHEDULES = ("constant", "cosine")
 CHECKPOINT = "checkpoint.pt"
 LOG = "log.csv"
 SUMMARY = "summary.json"
@@ -82,6 +84,10 @@ class TrainConfig:
         shape_lr: Adam's learning rate for the template and the basis (TTP used 1e-2 for the
             basis, 100 times its network's 1e-4).
         betas: Adam's betas.
+        schedule: the learning-rate schedule, ``"constant"`` or ``"cosine"`` (each rate
+            decays to 0 at the last step by half a cosine, after a linear warm-up over the
+            first ``warmup_steps``).
+        warmup_steps: steps of the linear warm-up of the ``"cosine"`` schedule.
         max_grad_norm: gradients are clipped to this total norm (``inf``: not clipped); a
             step whose gradient norm is not finite is skipped (and counted).
         seed: the seed of everything random in the run.
@@ -109,6 +115,8 @@ class TrainConfig:
     lr: float = 1e-3
     shape_lr: float = 1e-3
     betas: tuple[float, float] = (0.9, 0.999)
+    schedule: str = "constant"
+    warmup_steps: int = 0
     max_grad_norm: float = 10.0
     seed: int = 0
     weights: LossWeights = field(default_factory=LossWeights)
@@ -125,7 +133,7 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected a positive int, got {value!r}")
-        for name in ("rigid_steps", "seed"):
+        for name in ("rigid_steps", "seed", "warmup_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
@@ -142,22 +150,26 @@ class TrainConfig:
         if not isinstance(self.warps, EquivarianceWarps):
             raise TypeError(f"warps: expected EquivarianceWarps, got {type(self.warps).__name__}")
         check_choice(self.batchnorm, "batchnorm", BATCHNORM)
+        check_choice(self.schedule, "schedule", SCHEDULES)
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
 
     @classmethod
     def quick(cls, *, keypoints: bool = True, **changes: object) -> TrainConfig:
-        """The configuration measured for quick CPU runs (a minute or so per model).
+        """The configuration measured for quick CPU runs (minutes per model).
 
-        200 steps (80 rigid) of batches of 16, renders at 32 px, the recipe's weights without
-        the texture, visibility and camera-flip terms, and a keypoint weight of 5 rather than
-        12. In runs this short from a random encoder the texture and visibility terms held
-        the pose back (TTP, no keypoints, synthetic birds at 64 px, width-16 encoder: test
-        mask IoU 0.46 with them in the second stage, 0.60 without), a keypoint weight of 12
-        pulled the silhouette off (mask IoU 0.39 and PCK@0.1 0.17 at 12, 0.50 and 0.28 at 5),
-        and the camera-flip term doubles the cost of a step.
+        200 steps (80 rigid) of batches of 16, renders at 32 px, and the recipe's weights
+        changed where short runs from a random encoder measured a cost: no texture,
+        visibility, camera-flip and equivariance terms, a keypoint weight of 5 rather than 12,
+        and (with keypoints) the keypoint term on the regressed points too
+        (``point_keypoints=5``). The figures (synthetic birds at 64 px, width-16 encoder, test
+        split) are in the docs' reproduction page: the texture and visibility terms held the
+        pose back (test mask IoU 0.46 with them in the second stage, 0.60 without), a
+        keypoint weight of 12 pulled the silhouette off, the equivariance term cost 27 % of a
+        step and did not help in 600 steps (median rotation error 46.5 degrees with it, 40.8
+        without), and the camera-flip term doubles the cost of a step.
 
         Args:
-            keypoints: keep the keypoint term (the "kp" setting) or not ("nokp").
+            keypoints: keep the keypoint terms (the "kp" setting) or not ("nokp").
             changes: other fields to change.
 
         Returns:
@@ -167,9 +179,9 @@ class TrainConfig:
             >>> TrainConfig.quick(keypoints=False).weights.keypoints
             0.0
         """
-        off = {"texture": 0.0, "visibility": 0.0, "camera_flip": 0.0}
+        off = {"texture": 0.0, "visibility": 0.0, "camera_flip": 0.0, "equivariance": 0.0}
         if keypoints:
-            weights = LossWeights(**off, keypoints=5.0)
+            weights = LossWeights(**off, keypoints=5.0, point_keypoints=5.0)
         else:
             weights = LossWeights.without_keypoints(**off)
         base = {
@@ -186,6 +198,15 @@ class TrainConfig:
         if step < self.rigid_steps and self.rigid_weights is not None:
             return self.rigid_weights
         return self.weights
+
+    def lr_factor(self, step: int) -> float:
+        """The factor of every learning rate at global batch ``step`` (see ``schedule``)."""
+        if self.schedule == "constant":
+            return 1.0
+        if step < self.warmup_steps:
+            return (step + 1) / self.warmup_steps
+        span = max(self.steps - self.warmup_steps, 1)
+        return 0.5 * (1.0 + math.cos(math.pi * (step - self.warmup_steps) / span))
 
     def replace(self, **changes: object) -> TrainConfig:
         """A copy with some fields changed."""
@@ -326,6 +347,7 @@ class Trainer:
         if shape:
             groups.append({"params": shape, "lr": cfg.shape_lr})
         self.optimizer = torch.optim.Adam(groups, betas=cfg.betas)
+        self._base_lrs = [group["lr"] for group in groups]
         self.parameters = network + shape
         if self.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -515,6 +537,9 @@ class Trainer:
         total.backward()
         norm = torch.nn.utils.clip_grad_norm_(self.parameters, cfg.max_grad_norm)
         if bool(torch.isfinite(norm)):
+            factor = cfg.lr_factor(self.step)
+            for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
+                group["lr"] = base * factor
             self.optimizer.step()
         else:
             self.optimizer.zero_grad(set_to_none=True)

@@ -19,9 +19,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ttp.geometry.validation import check_choice
 from ttp.solvers import PoseDeformSolver
 
 from .encoder import ResNet18Encoder
+from .heads import HEADS, SoftArgmaxPointHead
 from .reconstruction import MeshReconstructor, Reconstruction, canonical_view
 
 __all__ = ["TTP"]
@@ -70,6 +72,9 @@ class TTP(MeshReconstructor):
         learn_template: learn the template too.
         basis_init: standard deviation of the initial basis, template units.
         init_scale: the scale of the initial points' camera.
+        head: ``"linear"`` (the paper's) or ``"soft_argmax"``, a spatial head on the
+            encoder's stride-8 map (:class:`~ttp.models.heads.SoftArgmaxPointHead`; it needs
+            a :class:`~ttp.models.ResNet18Encoder`).
 
     Example:
         >>> import trimesh
@@ -99,6 +104,7 @@ class TTP(MeshReconstructor):
         learn_template: bool = True,
         basis_init: float = 1e-2,
         init_scale: float = 0.4,
+        head: str = "linear",
     ) -> None:
         super().__init__(template, faces, learn_template=learn_template)
         if isinstance(num_basis, bool) or not isinstance(num_basis, int) or num_basis < 0:
@@ -107,16 +113,28 @@ class TTP(MeshReconstructor):
             raise ValueError(f"init_scale: expected a positive number, got {init_scale!r}")
         dtype, device = template.dtype, template.device
         self.encoder = ResNet18Encoder() if encoder is None else encoder
+        check_choice(head, "head", HEADS)
         self.encoder.to(device=device, dtype=dtype)
         num_verts = self.num_verts
-        self.head = nn.Linear(_feature_dim(self.encoder), 3 * num_verts, device=device, dtype=dtype)
         with torch.no_grad():
-            self.head.weight.mul_(0.1)
             start = init_scale * (template.detach() @ canonical_view(dtype, device).T)[:, :2]
-            bias = torch.cat(
-                (torch.atanh(start.clamp(-0.95, 0.95)), start.new_zeros(num_verts, 1)), 1
-            )
-            self.head.bias.copy_(bias.reshape(-1))
+        self.head_type = head
+        if head == "soft_argmax":
+            if not isinstance(self.encoder, ResNet18Encoder):
+                raise TypeError(
+                    f"encoder: head='soft_argmax' needs a ResNet18Encoder, got "
+                    f"{type(self.encoder).__name__}"
+                )
+            self.head = SoftArgmaxPointHead(self.encoder.width, start)
+        else:
+            features = _feature_dim(self.encoder)
+            self.head = nn.Linear(features, 3 * num_verts, device=device, dtype=dtype)
+            with torch.no_grad():
+                self.head.weight.mul_(0.1)
+                bias = torch.cat(
+                    (torch.atanh(start.clamp(-0.95, 0.95)), start.new_zeros(num_verts, 1)), 1
+                )
+                self.head.bias.copy_(bias.reshape(-1))
         if num_basis:
             self.basis = nn.Parameter(
                 basis_init * torch.randn(num_basis, num_verts, 3, dtype=dtype, device=device)
@@ -142,6 +160,8 @@ class TTP(MeshReconstructor):
             ``(points2d (B, N, 2) NDC, visibility (B, N) in [0, 1])``.
         """
         self._check_image(image)
+        if self.head_type == "soft_argmax":
+            return self.head(self.encoder.trunk_features(image))
         features = self.encoder(image).flatten(1)
         raw = self.head(features).view(image.shape[0], self.num_verts, 3)
         return torch.tanh(raw[..., :2]), torch.sigmoid(raw[..., 2])
