@@ -3,8 +3,8 @@
 It builds a 642-vertex sphere template (the size of TTP's bird template) and a bird-like
 deformation of it, normalises it, subdivides it once with Loop's scheme, views it through
 random weak-perspective cameras and their mirrors, checks the SO(3) maps at the hard angles,
-and writes a report and a figure to ``--out``. This is the main job until the reproduction
-example exists.
+and writes a report and a figure to ``--out``. (The README's main job is
+``examples/reproduce_ttp.py``.)
 
 Run: ``python examples/demo_geometry.py --out results/demo_geometry``
 """

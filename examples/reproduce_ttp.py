@@ -87,8 +87,9 @@ METRIC_NAMES = (
     "vertex_error",
 )
 MODES = ("tiny", "quick", "medium", "full")
-#: the TTP head of the tables (see docs/reproduce_ttp.rst for both)
-DEFAULT_HEAD = "linear"
+#: TTP's head in each mode: the paper's linear layer learns the viewpoint too slowly for the
+#: minutes of the quick and medium modes (docs/reproduce_ttp.rst has both)
+HEADS = {"tiny": "linear", "quick": "soft_argmax", "medium": "soft_argmax", "full": "linear"}
 
 #: sizes of each mode; "tiny" is for the test suite (seconds, numbers meaningless)
 PRESETS = {
@@ -111,9 +112,9 @@ PRESETS = {
         image_size=64,
         train_size=4096,
         test_size=200,
-        steps=600,
-        rigid_steps=200,
-        diagnostic_steps=300,
+        steps=1000,
+        rigid_steps=330,
+        diagnostic_steps=400,
         batch_size=16,
         width=16,
         num_basis=8,
@@ -194,7 +195,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.methods is None:
         args.methods = list(METHODS + DIAGNOSTICS)
     if args.head is None:
-        args.head = DEFAULT_HEAD
+        args.head = HEADS[args.mode]
     if args.jobs is None:
         args.jobs = 2 if (os.cpu_count() or 1) >= 2 else 1
     if args.jobs < 1:
@@ -521,7 +522,18 @@ def results_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def test_time_table(model, test, template) -> dict[str, dict]:
+def cpu_name() -> str:
+    """The CPU's model name (from /proc/cpuinfo on Linux), else the machine type."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def solver_table(model, test, template) -> dict[str, dict]:
     """Table 2: the trained ``ttp_kp`` with 1 to 4 rounds of the alternation, and joint."""
     rows = {}
     gamma = model.solver.gamma
@@ -559,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
             name = shared.get(k) if shared.get(k) in by_name else f"ttp_kp_basis{k}"
             report["basis"][str(k)] = summarize(by_name[name]["values"])
         main_model = load_model(by_name["ttp_kp"]["run"], template, args)
-        report["iterations"] = test_time_table(main_model, test, template)
+        report["iterations"] = solver_table(main_model, test, template)
 
     summary = (
         f"{len(template.verts)}-vertex template, {args.image_size} px, {args.train_size} training "
@@ -572,7 +584,7 @@ def main(argv: list[str] | None = None) -> int:
     report["mode"] = args.mode
     report["seed"] = args.seed
     report["machine"] = {
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": cpu_name(),
         "cores": os.cpu_count(),
         "jobs": args.jobs,
         "threads_per_job": args.threads,

@@ -16,5 +16,12 @@ echo "== ruff"
 echo "== pytest"
 "$py" -m pytest -q "$@"
 
+# The tests whose results a CPU could change (data generation, caches, training and resume)
+# once more under another BLAS code path, torch's scalar kernels and one thread, so that a
+# result that holds only for this machine's vector width or thread count fails here first.
+echo "== pytest, portability pass (MKL_CBWR=COMPATIBLE, ATEN_CPU_CAPABILITY=default, 1 thread)"
+MKL_CBWR=COMPATIBLE ATEN_CPU_CAPABILITY=default OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+    "$py" -m pytest -q -p no:randomly tests/data tests/models/test_trainer.py
+
 echo "== benchmarks (smoke: one round each, tiny sizes)"
 TTP_BENCH_SMOKE=1 "$py" -m pytest -q benchmarks --benchmark-disable -p no:randomly

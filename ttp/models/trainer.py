@@ -161,12 +161,15 @@ class TrainConfig:
         changed where short runs from a random encoder measured a cost: no texture,
         visibility, camera-flip and equivariance terms, a keypoint weight of 5 rather than 12,
         and (with keypoints) the keypoint term on the regressed points too
-        (``point_keypoints=5``). The figures (synthetic birds at 64 px, width-16 encoder, test
-        split) are in the docs' reproduction page: the texture and visibility terms held the
-        pose back (test mask IoU 0.46 with them in the second stage, 0.60 without), a
-        keypoint weight of 12 pulled the silhouette off, the equivariance term cost 27 % of a
-        step and did not help in 600 steps (median rotation error 46.5 degrees with it, 40.8
-        without), and the camera-flip term doubles the cost of a step.
+        (``point_keypoints=5``); the template and the basis learn at ``shape_lr=1e-4``, a
+        tenth of the network's rate. The figures (synthetic birds at 64 px, width-16
+        encoder, test split) are in the docs' reproduction page: the texture and visibility
+        terms held the pose back (test mask IoU 0.46 with them in the second stage, 0.60
+        without), a keypoint weight of 12 pulled the silhouette off, the equivariance term
+        cost 27 % of a step and did not help in 600 steps (median rotation error 46.5
+        degrees with it, 40.8 without), the camera-flip term doubles the cost of a step, and
+        at the network's rate the template and the basis bent to absorb the early pose
+        errors (aligned vertex error 0.116 against 0.086 at 1e-4, 1000 steps).
 
         Args:
             keypoints: keep the keypoint terms (the "kp" setting) or not ("nokp").
@@ -189,6 +192,7 @@ class TrainConfig:
             "rigid_steps": 80,
             "batch_size": 16,
             "render_size": 32,
+            "shape_lr": 1e-4,
             "weights": weights,
         }
         return cls(**{**base, **changes})
