@@ -20,10 +20,9 @@ field's protocols (``ttp.metrics``), in the layout of the paper's tables:
 Usage::
 
     python examples/reproduce_ttp.py --out results/ttp_quick            # quick: <= 10 min, 2 cores
-    python examples/reproduce_ttp.py --medium --out results/ttp_medium  # <= 60 min
+    python examples/reproduce_ttp.py --medium --out results/ttp_medium  # sized for an hour
     python examples/reproduce_ttp.py --full --out results/ttp_full      # hours
-    python examples/reproduce_ttp.py --template ../shared/data/templates/bird.obj \\
-        --keypoints ../shared/data/templates/bird_keypoints.json
+    python examples/reproduce_ttp.py --template MESH.obj --keypoints KEYPOINTS.json
 
 The trainings run ``--jobs`` at a time in worker processes (default: two on a machine with two
 or more cores, one torch thread each: a training step of these small models does not get
@@ -46,7 +45,7 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -167,7 +166,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--quick", action="store_true", help="the <= 10 minute run (default)")
     mode.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
-    mode.add_argument("--medium", action="store_true", help="the <= 60 minute run")
+    mode.add_argument("--medium", action="store_true", help="a run sized for an hour")
     mode.add_argument("--full", action="store_true", help="the long run (hours on a CPU)")
     parser.add_argument("--out", type=Path, default=None, help="output directory")
     parser.add_argument("--template", type=Path, default=None, help="a mesh instead of the bird")
@@ -338,11 +337,12 @@ def run_all(runs: list[Run], args: argparse.Namespace) -> list[dict[str, object]
             return results
         with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
             futures = [pool.submit(train_run, run, args) for run in runs]
-            for future in futures:
+            for future in as_completed(futures):
                 results.append(future.result())
-                bar.set_postfix_str(results[-1]["run"].name)
+                bar.set_postfix_str(f"{results[-1]['run'].name} done")
                 bar.update(1)
-    return results
+    order = {run.name: i for i, run in enumerate(runs)}
+    return sorted(results, key=lambda r: order[r["run"].name])
 
 
 def shaded(verts: torch.Tensor, faces: torch.Tensor, camera: WeakPerspectiveCamera, size: int):

@@ -233,6 +233,12 @@ def test_learning_rate_schedules() -> None:
     assert all(a >= b for a, b in itertools.pairwise(factors))
     with pytest.raises(ValueError, match="schedule"):
         TrainConfig(schedule="linear")
+    with pytest.raises(ValueError, match="warmup_steps"):
+        TrainConfig(steps=10, schedule="cosine", warmup_steps=11)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        TrainConfig(steps=10, warmup_steps=2)  # constant: no warm-up
+    with pytest.raises(ValueError, match="step"):
+        cosine.lr_factor(-1)
 
 
 def test_cosine_schedule_sets_the_optimizer_rates(data) -> None:
@@ -400,6 +406,8 @@ def test_evaluate_metrics_against_the_metrics(data) -> None:
     values = per_image_metrics(model, data, keypoint_matrix=keypoint_matrix(), batch_size=5)
     assert values["rotation_error_deg"].shape == (8,) and values["mask_iou"].shape == (8,)
     assert summarize(values) == pytest.approx(result, rel=1e-6)
+    with pytest.raises(ValueError, match="values"):
+        summarize({"rotation_error_deg": values["rotation_error_deg"]})
     expected_v = aligned_vertex_error(out.vertices, batch["vertices"], 1.0).mean()
     assert result["vertex_error"] == pytest.approx(float(expected_v), rel=1e-4)
     assert 0 <= result["mask_iou"] <= 1 and 0 <= result["pck_0.1"] <= result["pck_0.15"] <= 1

@@ -258,9 +258,17 @@ def test_soft_argmax_head_points_follow_the_heatmaps() -> None:
         points[0, 0], torch.stack((centres[6], centres[1])), atol=1e-5, rtol=0
     )
     torch.testing.assert_close(points[0, 1], torch.zeros(2), atol=1e-6, rtol=0)  # uniform
-    # other map sizes are pooled to the lattice
+    # larger maps are pooled to the lattice
     maps = {"layer2": torch.rand(1, 8, 16, 16), "layer4": torch.rand(1, 32, 4, 4)}
     assert head(maps)[0].shape == (1, 2, 2)
+    with pytest.raises(ValueError, match="features"):
+        head({"layer2": maps["layer2"]})
+    with pytest.raises(ShapeError, match="start"):
+        SoftArgmaxPointHead(4, torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="grid"):
+        SoftArgmaxPointHead(4, torch.zeros(2, 2), grid=0)
+    with pytest.raises(ValueError, match="prior_width"):
+        SoftArgmaxPointHead(4, torch.zeros(2, 2), prior_width=0.0)
 
 
 def test_head_choice_is_checked() -> None:

@@ -133,7 +133,11 @@ def per_image_metrics(
     unit: float | None = None,
     device: torch.device | str | None = None,
 ) -> dict[str, torch.Tensor]:
-    """The per-image values behind :func:`evaluate` (same arguments), float64 on the CPU.
+    """The per-image values behind :func:`evaluate`, float64 on the CPU.
+
+    Args:
+        model, dataset, keypoint_matrix, batch_size, solver, unit, device: as for
+            :func:`evaluate`.
 
     Returns:
         ``"mask_iou"``, ``"rotation_error_deg"`` and ``"vertex_error"`` as (M,) tensors over
@@ -197,7 +201,20 @@ def per_image_metrics(
 
 
 def summarize(values: dict[str, torch.Tensor]) -> dict[str, float]:
-    """The metrics of :func:`evaluate` from the per-image values of :func:`per_image_metrics`."""
+    """The metrics of :func:`evaluate` from the per-image values of :func:`per_image_metrics`.
+
+    Args:
+        values: what :func:`per_image_metrics` returned (or a subset of the images of it).
+
+    Returns:
+        The metrics by name, as :func:`evaluate` gives them. The median is torch's (the lower
+        of the two middle values for an even number of images).
+
+    Raises:
+        ValueError: ``values`` without ``"mask_iou"``.
+    """
+    if not isinstance(values, dict) or "mask_iou" not in values:
+        raise ValueError("values: expected the dict of per_image_metrics, with 'mask_iou'")
     result = {"mask_iou": float(values["mask_iou"].mean())}
     if "kp_pred" in values:
         pck = keypoint_pck(

@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ttp.geometry.validation import check_tensor
+
 __all__ = ["HEADS", "SoftArgmaxPointHead"]
 
 #: the names of the heads
@@ -32,8 +34,8 @@ class SoftArgmaxPointHead(nn.Module):
         width: the encoder trunk's base width (``layer2`` has ``2 width`` channels, ``layer4``
             ``8 width``).
         start: (N, 2) NDC points the head starts at (the prior's bumps).
-        grid: the lattice side (8 for 64 px images, whose ``layer2`` map is 8 x 8; other
-            sizes are pooled or interpolated to it).
+        grid: the lattice side (8 for 64 px images, whose ``layer2`` map is 8 x 8; larger
+            maps are average-pooled to it).
         hidden: channels of the fused map.
         prior_width: the standard deviation of the prior's bumps, in cells.
 
@@ -55,6 +57,12 @@ class SoftArgmaxPointHead(nn.Module):
         prior_width: float = 1.0,
     ) -> None:
         super().__init__()
+        check_tensor(start, "start", ("N", 2))
+        for name, value in (("width", width), ("grid", grid), ("hidden", hidden)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected a positive int, got {value!r}")
+        if not prior_width > 0:
+            raise ValueError(f"prior_width: expected a positive number, got {prior_width!r}")
         num_verts = start.shape[0]
         dtype, device = start.dtype, start.device
         kw = {"dtype": dtype, "device": device}
@@ -76,7 +84,18 @@ class SoftArgmaxPointHead(nn.Module):
         self.prior = nn.Parameter(-(dx.square() + dy.square()) / (2 * prior_width**2))
 
     def forward(self, features: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(points (B, N, 2) NDC, visibility (B, N))`` from the trunk's maps."""
+        """The points and visibilities from the trunk's maps.
+
+        Args:
+            features: :meth:`~ttp.models.ResNet18Encoder.trunk_features`: ``"layer2"``
+                (B, 2 width, H / 8, W / 8) and ``"layer4"`` (B, 8 width, H / 32, W / 32).
+
+        Returns:
+            ``(points (B, N, 2) NDC, visibility (B, N) in (0, 1))``.
+        """
+        missing = [k for k in ("layer2", "layer4") if k not in features]
+        if missing:
+            raise ValueError(f"features: expected the trunk's maps, missing {missing}")
         fine, coarse = features["layer2"], features["layer4"]
         coarse = F.interpolate(coarse, size=fine.shape[-2:], mode="bilinear", align_corners=False)
         x = self.fuse(torch.cat((fine, coarse), 1))

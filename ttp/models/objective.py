@@ -56,8 +56,8 @@ The terms (each computed only when its weight is positive and what it needs is t
 - ``point_keypoints``: the same loss of the regressed points :math:`K u` (TTP only): a direct
   signal to the network that does not pass through the solve (off in the paper's recipe);
 - ``camera``: :func:`~ttp.losses.camera_loss` against the batch's ground-truth camera
-  (``"rotation"``, ``"translation"``, ``"scale"``; synthetic data only): an oracle, the upper
-  bound of what an encoder learns of the viewpoint in a given budget;
+  (``"rotation"``, ``"translation"``, ``"scale"``; synthetic data only): an oracle, what an
+  encoder learns of the viewpoint by direct regression in a given budget;
 - ``arap``: :class:`~ttp.losses.ARAPLoss` of the reconstruction against the initial template
   (normalised by N);
 - ``deformation``: :func:`~ttp.losses.deformation_loss` of the reconstruction against the

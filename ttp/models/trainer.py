@@ -85,9 +85,10 @@ class TrainConfig:
             basis, 100 times its network's 1e-4).
         betas: Adam's betas.
         schedule: the learning-rate schedule, ``"constant"`` or ``"cosine"`` (each rate
-            decays to 0 at the last step by half a cosine, after a linear warm-up over the
-            first ``warmup_steps``).
-        warmup_steps: steps of the linear warm-up of the ``"cosine"`` schedule.
+            follows half a cosine from its value to 0 at step ``steps``, after a linear
+            warm-up over the first ``warmup_steps``).
+        warmup_steps: steps of the linear warm-up of the ``"cosine"`` schedule (at most
+            ``steps``; 0 with ``"constant"``).
         max_grad_norm: gradients are clipped to this total norm (``inf``: not clipped); a
             step whose gradient norm is not finite is skipped (and counted).
         seed: the seed of everything random in the run.
@@ -151,6 +152,14 @@ class TrainConfig:
             raise TypeError(f"warps: expected EquivarianceWarps, got {type(self.warps).__name__}")
         check_choice(self.batchnorm, "batchnorm", BATCHNORM)
         check_choice(self.schedule, "schedule", SCHEDULES)
+        if self.warmup_steps > self.steps:
+            raise ValueError(
+                f"warmup_steps: expected at most steps={self.steps}, got {self.warmup_steps}"
+            )
+        if self.warmup_steps and self.schedule == "constant":
+            raise ValueError(
+                f"warmup_steps: the constant schedule has no warm-up, got {self.warmup_steps}"
+            )
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
 
     @classmethod
@@ -169,7 +178,8 @@ class TrainConfig:
         cost 27 % of a step and did not help in 600 steps (median rotation error 46.5
         degrees with it, 40.8 without), the camera-flip term doubles the cost of a step, and
         at the network's rate the template and the basis bent to absorb the early pose
-        errors (aligned vertex error 0.116 against 0.086 at 1e-4, 1000 steps).
+        errors (aligned vertex error 0.116 after 1200 steps at 1e-3, 0.086 after 1000 steps
+        at 1e-4).
 
         Args:
             keypoints: keep the keypoint terms (the "kp" setting) or not ("nokp").
@@ -204,7 +214,16 @@ class TrainConfig:
         return self.weights
 
     def lr_factor(self, step: int) -> float:
-        """The factor of every learning rate at global batch ``step`` (see ``schedule``)."""
+        """The factor of every learning rate at global batch ``step`` (see ``schedule``).
+
+        Args:
+            step: the global batch, a non-negative int.
+
+        Returns:
+            The factor, in [0, 1].
+        """
+        if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+            raise ValueError(f"step: expected a non-negative int, got {step!r}")
         if self.schedule == "constant":
             return 1.0
         if step < self.warmup_steps:

@@ -73,7 +73,7 @@ class TTP(MeshReconstructor):
         basis_init: standard deviation of the initial basis, template units.
         init_scale: the scale of the initial points' camera.
         head: ``"linear"`` (the paper's) or ``"soft_argmax"``, a spatial head on the
-            encoder's stride-8 map (:class:`~ttp.models.heads.SoftArgmaxPointHead`; it needs
+            encoder's stride-8 map (:class:`~ttp.models.SoftArgmaxPointHead`; it needs
             a :class:`~ttp.models.ResNet18Encoder`).
 
     Example:
