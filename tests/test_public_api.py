@@ -17,6 +17,7 @@ PUBLIC = {
         "check_choice",
         "check_faces",
         "check_tensor",
+        "check_values",
         "face_areas",
         "face_normals",
         "geodesic_distance",

@@ -142,6 +142,10 @@ def test_keypoint_pck_errors():
         keypoint_pck(points, target, visibility, bbox[:2])
     with pytest.raises(TypeError, match=r"normalizer: expected dtype torch\.float64 like points"):
         keypoint_pck(points, target, visibility, bbox.float())
+    # a negative normaliser made every keypoint correct (PCK 1.0); zero and NaN divide
+    for bad, message in ((-bbox, "positive"), (0 * bbox, "positive"), (bbox * torch.nan, "finite")):
+        with pytest.raises(ValueError, match=f"normalizer: expected {message}"):
+            keypoint_pck(points, target, visibility, bad)
     with pytest.raises(TypeError, match=r"target: expected dtype torch\.float64 like points"):
         keypoint_pck(points, target.float(), visibility, bbox)
     with pytest.raises(ValueError, match="thresholds: expected at least one threshold"):

@@ -133,3 +133,19 @@ def test_errors():
         mask_iou(x, x.bool())
     with pytest.raises(ValueError, match="reduction: expected one of 'mean', 'none', got 'sum'"):
         mask_iou(x, x, reduction="sum")
+
+
+@pytest.mark.parametrize(
+    ("silhouette_scale", "mask_scale", "name", "message"),
+    [
+        (1.0, 255.0, "mask", "in \\[0.0, 1.0\\]"),
+        (-1.0, 1.0, "silhouette", "in \\[0.0, 1.0\\]"),
+        (float("nan"), 1.0, "silhouette", "finite"),
+        (1.0, float("inf"), "mask", "finite"),
+    ],
+)
+def test_values_outside_the_unit_interval_are_errors(silhouette_scale, mask_scale, name, message):
+    mask = torch.zeros(2, 4, 4)
+    mask[:, :2] = 1.0
+    with pytest.raises(ValueError, match=f"{name}: expected .*{message}"):
+        mask_iou(silhouette_scale * mask, mask_scale * mask)

@@ -46,7 +46,7 @@ from .so3 import (
     so3_right_jacobian_inverse,
     so3_vee,
 )
-from .validation import ShapeError, check_choice, check_faces, check_tensor
+from .validation import ShapeError, check_choice, check_faces, check_tensor, check_values
 
 __all__ = [
     "LoopSubdivision",
@@ -57,6 +57,7 @@ __all__ = [
     "check_choice",
     "check_faces",
     "check_tensor",
+    "check_values",
     "face_areas",
     "face_normals",
     "geodesic_distance",

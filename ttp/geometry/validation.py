@@ -15,6 +15,7 @@ __all__ = [
     "check_choice",
     "check_faces",
     "check_tensor",
+    "check_values",
     "format_shape",
 ]
 
@@ -116,6 +117,54 @@ def check_tensor(
         )
     sizes.update(bound)
     return sizes
+
+
+def check_values(
+    tensor: torch.Tensor,
+    name: str,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    positive: bool = False,
+) -> None:
+    """Raise a :class:`ValueError` naming ``name`` unless every value is finite and in range.
+
+    One reduction per condition (on a GPU, one synchronisation each): meant for the entry
+    points of metrics and losses, not for inner loops.
+
+    Args:
+        tensor: a floating tensor (its shape and dtype checked already).
+        name: the argument's name, for the message.
+        low: the smallest allowed value, or None.
+        high: the largest allowed value, or None.
+        positive: the values must be above 0.
+
+    Example:
+        >>> check_values(torch.tensor([0.0, 1.0]), "mask", low=0.0, high=1.0)
+        >>> check_values(torch.tensor([0.0, 255.0]), "mask", low=0.0, high=1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: mask: expected values in [0.0, 1.0], got a largest value of 255.0
+    """
+    if tensor.numel() == 0:
+        return
+    finite = torch.isfinite(tensor)
+    if not bool(finite.all()):
+        bad = int((~finite).sum())
+        raise ValueError(f"{name}: expected finite values, got {bad} NaN or infinite")
+    span = f"[{low}, {high}]" if low is not None and high is not None else None
+    if low is not None and bool((tensor < low).any()):
+        expected = f"values in {span}" if span else f"values >= {low}"
+        smallest = float(tensor.min())
+        raise ValueError(f"{name}: expected {expected}, got a smallest value of {smallest}")
+    if high is not None and bool((tensor > high).any()):
+        expected = f"values in {span}" if span else f"values <= {high}"
+        largest = float(tensor.max())
+        raise ValueError(f"{name}: expected {expected}, got a largest value of {largest}")
+    if positive and bool((tensor <= 0).any()):
+        raise ValueError(
+            f"{name}: expected positive values, got a smallest value of {float(tensor.min())}"
+        )
 
 
 def check_choice(value: object, name: str, choices: Sequence[object]) -> None:

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ttp.geometry import ShapeError, check_tensor
+from ttp.geometry import ShapeError, check_tensor, check_values
 
 __all__ = ["keypoint_pck", "keypoint_pck_per_keypoint", "transfer_pck"]
 
@@ -99,7 +99,7 @@ def keypoint_pck_per_keypoint(
         A keypoint that is not visible in any instance has no PCK; it gets 0 here (use
         ``visibility.sum(0) > 0`` to tell it apart), and :func:`keypoint_pck` leaves it out of
         the average. The comparison is strict (:math:`e < \alpha`, as in CMR). ``normalizer``
-        must be positive (its values are not checked).
+        must be positive and finite (checked: a ValueError names it).
 
     Example:
         >>> target = torch.zeros(2, 2, 2)
@@ -111,6 +111,7 @@ def keypoint_pck_per_keypoint(
     """
     sizes = _check_points(points, target, visibility)
     check_tensor(normalizer, "normalizer", ("B",), sizes=sizes)
+    check_values(normalizer, "normalizer", positive=True)
     if normalizer.dtype != points.dtype:
         raise TypeError(
             f"normalizer: expected dtype {points.dtype} like points, got {normalizer.dtype}"

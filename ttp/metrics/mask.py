@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from ttp.geometry import check_tensor
-from ttp.geometry.validation import check_choice
+from ttp.geometry.validation import check_choice, check_values
 
 __all__ = ["mask_iou"]
 
@@ -36,7 +36,8 @@ def mask_iou(silhouette: torch.Tensor, mask: torch.Tensor, reduction: str = "mea
     Raises:
         TypeError: a non-tensor, a non-floating dtype, or differing dtypes.
         ShapeError: the shapes are not (B, H, W) or differ.
-        ValueError: an unknown ``reduction``.
+        ValueError: an unknown ``reduction``, or values that are not finite or outside
+            [0, 1] (a 0-255 mask, say).
 
     Note:
         An image whose silhouette and mask are both empty (a union of exactly 0) has IoU 1:
@@ -60,6 +61,8 @@ def mask_iou(silhouette: torch.Tensor, mask: torch.Tensor, reduction: str = "mea
             f"mask: expected dtype {silhouette.dtype} like silhouette, got {mask.dtype}"
         )
     check_choice(reduction, "reduction", ("mean", "none"))
+    check_values(silhouette, "silhouette", low=0.0, high=1.0)
+    check_values(mask, "mask", low=0.0, high=1.0)
     product = mask * silhouette
     intersection = product.sum(dim=(1, 2))  # (B,)
     union = (mask + silhouette - product).sum(dim=(1, 2))  # (B,)
