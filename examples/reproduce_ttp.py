@@ -59,6 +59,7 @@ from tqdm.auto import tqdm
 from ttp.data import SyntheticCategory, bird_template, load_template
 from ttp.geometry import WeakPerspectiveCamera, so3_exp, vertex_normals
 from ttp.models import (
+    METRICS,
     TTP,
     CMRBaseline,
     LossWeights,
@@ -77,14 +78,6 @@ from ttp.solvers import PoseDeformSolver
 
 METHODS = ("ttp_kp", "ttp_nokp", "ttp_rigid_kp", "ttp_rigid_nokp", "cmr_kp", "cmr_nokp")
 DIAGNOSTICS = ("oracle_camera", "ttp_joint_kp")
-METRIC_NAMES = (
-    "mask_iou",
-    "pck_0.1",
-    "pck_0.15",
-    "rotation_error_deg",
-    "rotation_error_median_deg",
-    "vertex_error",
-)
 MODES = ("tiny", "quick", "medium", "full")
 #: TTP's head in each mode: the paper's linear layer learns the viewpoint too slowly for the
 #: minutes of the quick and medium modes (docs/reproduce_ttp.rst has both)
@@ -481,11 +474,11 @@ def _cell(metrics: dict, key: str) -> str:
 
 def metric_table(title: str, labels: list[str], rows: dict[str, dict]) -> list[str]:
     """A markdown table: one row per entry of ``rows``, the label columns then the metrics."""
-    names = [n.replace("rotation_error", "rot").replace("_deg", "") for n in METRIC_NAMES]
+    names = [n.replace("rotation_error", "rot").replace("_deg", "") for n in METRICS]
     lines = [f"## {title}", "", "| " + " | ".join([*labels, *names]) + " |"]
-    lines.append("|" + "---|" * (len(labels) + len(METRIC_NAMES)))
+    lines.append("|" + "---|" * (len(labels) + len(METRICS)))
     for label, metrics in rows.items():
-        cells = [label, *(_cell(metrics, k) for k in METRIC_NAMES)]
+        cells = [label, *(_cell(metrics, k) for k in METRICS)]
         lines.append("| " + " | ".join(cells) + " |")
     return [*lines, ""]
 

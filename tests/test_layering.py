@@ -1,4 +1,4 @@
-"""The import layering of DESIGN.md, checked on the source (imports point down only)."""
+"""The import layering of docs/index.rst, checked on the source (imports point down only)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Tests for ttp.geometry.camera.WeakPerspectiveCamera.
 
-Reference: the weak-perspective formula of DESIGN.md written out in numpy (float64),
+Reference: the weak-perspective formula of docs/conventions.rst written out in numpy (float64),
 ``u = s (R X)_xy + t`` and ``depth = s (R X)_z``, and CMR's quaternion flip ``(w, x, -y, -z)``
 for the mirrored camera.
 """
@@ -47,7 +47,7 @@ def random_points(
 
 
 def numpy_reference(cam: WeakPerspectiveCamera, points: torch.Tensor):
-    """(u (B, N, 2), depth (B, N)) by the DESIGN.md formula, float64, one camera at a time."""
+    """(u (B, N, 2), depth (B, N)) by the documented formula, float64, one camera at a time."""
     R = cam.rotation.detach().cpu().double().numpy()
     t = cam.translation.detach().cpu().double().numpy()
     s = cam.scale.detach().cpu().double().numpy()

@@ -192,7 +192,7 @@ def test_ties_by_face_index() -> None:
 
 
 def test_cull_orientation() -> None:
-    """DESIGN.md: x right, y down, the camera looks along +z, faces counter-clockwise seen
+    """Conventions: x right, y down, the camera looks along +z, faces counter-clockwise seen
     from outside. A face whose outward normal (right-hand rule) points at the camera, -z, is
     front-facing and survives culling; the same face wound the other way is culled."""
     a, b, c = [-0.5, -0.5, 0.0], [-0.5, 0.5, 0.0], [0.5, 0.5, 0.0]

@@ -54,7 +54,7 @@ def test_project_mesh(dtype, tol, device, generator) -> None:
     v = verts.to(device, dtype)
     torch.testing.assert_close(out[..., :2], camera.project(v), **tol)
     torch.testing.assert_close(out[..., 2], camera.depth(v), **tol)
-    # the formula of DESIGN.md: u = s (R X)_xy + t, depth = s (R X)_z
+    # the formula of docs/conventions.rst: u = s (R X)_xy + t, depth = s (R X)_z
     rotated = v @ camera.rotation.transpose(-1, -2)
     expected = camera.scale[:, None, None] * rotated
     expected[..., :2] += camera.translation[:, None]

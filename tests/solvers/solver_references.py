@@ -1,6 +1,6 @@
 r"""Independent references for the solver tests (and peers for the benchmarks).
 
-None of these import ``ttp.solvers``: they restate the objective of DESIGN.md,
+None of these import ``ttp.solvers``: they restate the objective of docs/solvers.rst,
 
 .. math::
     l(R, t, s, c) = \sum_i v_i \| u_i - (s\,(R (T_i + B_i c))_{xy} + t) \|^2 + \gamma \|c\|^2,

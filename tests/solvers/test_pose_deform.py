@@ -1,4 +1,4 @@
-"""Tests for ``ttp.solvers.PoseDeformSolver``: the pose-and-deformation layer of DESIGN.md.
+"""Tests for ``ttp.solvers.PoseDeformSolver``: the pose-and-deformation layer (docs/solvers.rst).
 
 References: ``scipy.optimize.least_squares`` on the same objective from 20 random starts
 (``solver_references.scipy_multistart``); the paper's alternation written out here with
@@ -30,7 +30,7 @@ from ttp.solvers import PoseDeformOutput, PoseDeformSolver, PoseSolver, RidgeDef
 
 F64 = torch.float64
 DEG = math.pi / 180
-#: the fields of DESIGN.md's public contract, in order
+#: the fields of the output's public contract, in order
 DESIGN_FIELDS = (
     "rotation",
     "translation",

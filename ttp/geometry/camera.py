@@ -1,4 +1,4 @@
-r"""The weak-perspective (scaled orthographic) camera of DESIGN.md.
+r"""The weak-perspective (scaled orthographic) camera of :doc:`/conventions`.
 
 .. math::
     u = s\,(R X)_{xy} + t, \qquad \text{depth} = s\,(R X)_z

@@ -85,7 +85,8 @@ def normalize_verts(verts: torch.Tensor) -> torch.Tensor:
     .. math::
         V' = (V - \bar V) / \sqrt{\tfrac1N \textstyle\sum_i \|V_i - \bar V\|^2}
 
-    This is the template normalisation of DESIGN.md, used in training, evaluation and export.
+    This is the template normalisation of :doc:`/conventions`, used in training, evaluation
+    and export.
 
     Args:
         verts: (..., N, 3) vertices.

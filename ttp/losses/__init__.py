@@ -5,7 +5,7 @@ Each loss is a function ``<name>_loss(..., reduction="mean")`` that computes one
 sample and reduces it over the batch (``"none"`` returns the ``(B,)`` values, ``"mean"`` and
 ``"sum"`` a scalar); :class:`ARAPLoss` is the one module, because it precomputes the template's
 cotangent weights. Rendered silhouettes, renders and z-buffer visibilities come in as tensors,
-so the losses work with any rasteriser. Image coordinates are NDC (see the conventions page).
+so the losses work with any rasteriser. Image coordinates are NDC (:doc:`/conventions`).
 
 - silhouette: :func:`silhouette_distance_field`, :func:`chamfer_consistency_loss`,
   :func:`chamfer_coverage_loss`, :func:`mask_loss`, :func:`soft_iou_loss`;

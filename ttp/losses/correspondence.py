@@ -2,7 +2,7 @@ r"""Losses on the 2D points and visibilities the network regresses: the cycle lo
 projection of the reconstructed mesh, the visibility loss against the z-buffer, and the
 keypoint reprojection loss.
 
-All image coordinates are NDC (DESIGN.md); squared distances are in NDC units squared.
+All image coordinates are NDC (:doc:`/conventions`); squared distances are in NDC units squared.
 """
 
 from __future__ import annotations

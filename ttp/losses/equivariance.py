@@ -3,7 +3,7 @@ flip term.
 
 An affine image transform is a ``(B, 3, 3)`` matrix :math:`A` acting on homogeneous NDC points
 (columns, last row ``0 0 1``): the content at NDC point :math:`x` of the input image is at
-:math:`A x` in the output. NDC follows DESIGN.md: x right, y down, pixel centres as in
+:math:`A x` in the output. NDC follows :doc:`/conventions`: x right, y down, pixel centres as in
 ``grid_sample(..., align_corners=False)``, so pixel :math:`(j, i)` (column, row) has centre
 :math:`((2j + 1)/W - 1,\ (2i + 1)/H - 1)`.
 """

@@ -1,9 +1,9 @@
 r"""Texture losses between a render and the image, on the object: masked L1, masked SSIM and a
 perceptual (LPIPS-style) distance through any feature network.
 
-Images are ``(B, C, H, W)`` in [0, 1] and masks ``(B, H, W)`` in [0, 1] (DESIGN.md). A mask
-weights the pixels of the L1 and SSIM terms and, multiplied into both images first, keeps the
-background out of the SSIM windows and out of the features.
+Images are ``(B, C, H, W)`` in [0, 1] and masks ``(B, H, W)`` in [0, 1]
+(:doc:`/conventions`). A mask weights the pixels of the L1 and SSIM terms and, multiplied
+into both images first, keeps the background out of the SSIM windows and out of the features.
 """
 
 from __future__ import annotations

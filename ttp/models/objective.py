@@ -73,6 +73,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ttp.data import camera_from_batch
 from ttp.geometry import WeakPerspectiveCamera
 from ttp.geometry.validation import check_tensor
 from ttp.losses import (
@@ -242,7 +243,7 @@ def _ground_truth_camera(batch: dict[str, torch.Tensor]) -> WeakPerspectiveCamer
     missing = [k for k in ("rotation", "translation", "scale") if k not in batch]
     if missing:
         raise ValueError(f"batch: the camera term needs the ground-truth camera, missing {missing}")
-    return WeakPerspectiveCamera(batch["rotation"], batch["translation"], batch["scale"])
+    return camera_from_batch(batch)
 
 
 def _concat_cameras(a: WeakPerspectiveCamera, b: WeakPerspectiveCamera) -> WeakPerspectiveCamera:

@@ -162,7 +162,7 @@ def object_frame_shapes(output: PoseDeformOutput) -> torch.Tensor:
 def camera_frame_shapes(output: PoseDeformOutput) -> torch.Tensor:
     r"""(B, N, 3) each image's solved shape in the camera frame: x, y the projections
     :math:`s\,(R X)_{xy} + t` (the image points up to the residual), z the depth
-    :math:`s\,(R X)_z` of DESIGN.md's weak-perspective camera.
+    :math:`s\,(R X)_z` of the weak-perspective camera (:doc:`/conventions`).
 
     Args:
         output: a :class:`~ttp.solvers.PoseDeformOutput`.

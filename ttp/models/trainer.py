@@ -366,11 +366,11 @@ class Trainer:
         shape_names = {"template", "basis"}
         shape = [p for n, p in self.model.named_parameters() if n in shape_names]
         network = [p for n, p in self.model.named_parameters() if n not in shape_names]
-        groups = [{"params": network, "lr": cfg.lr}]
+        # "initial_lr" (torch's scheduler key) is the rate the schedule scales
+        groups = [{"params": network, "lr": cfg.lr, "initial_lr": cfg.lr}]
         if shape:
-            groups.append({"params": shape, "lr": cfg.shape_lr})
+            groups.append({"params": shape, "lr": cfg.shape_lr, "initial_lr": cfg.shape_lr})
         self.optimizer = torch.optim.Adam(groups, betas=cfg.betas)
-        self._base_lrs = [group["lr"] for group in groups]
         self.parameters = network + shape
         if self.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel
@@ -561,8 +561,8 @@ class Trainer:
         norm = torch.nn.utils.clip_grad_norm_(self.parameters, cfg.max_grad_norm)
         if bool(torch.isfinite(norm)):
             factor = cfg.lr_factor(self.step)
-            for group, base in zip(self.optimizer.param_groups, self._base_lrs, strict=True):
-                group["lr"] = base * factor
+            for group in self.optimizer.param_groups:
+                group["lr"] = group["initial_lr"] * factor
             self.optimizer.step()
         else:
             self.optimizer.zero_grad(set_to_none=True)

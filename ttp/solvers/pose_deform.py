@@ -20,7 +20,7 @@ METHODS = ("joint", "alternate")
 
 @dataclass(frozen=True)
 class PoseDeformOutput:
-    """The output of :class:`PoseDeformSolver` (the fields of DESIGN.md's public contract).
+    """The output of :class:`PoseDeformSolver` (its public contract: see :doc:`/solvers`).
 
     Attributes:
         rotation: (B, 3, 3) object-to-camera rotations, in SO(3).
