@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create or reuse the project's environment in .venv/ and install ttp into it (editable, with
-# the dev and docs extras). Safe to run again: it does nothing when the environment is current.
+# every extra: theseus, images, examples, dev, docs). Safe to run again: it does nothing when
+# the environment is current.
 #
 # The order matters:
 #   1. torch==2.13.0 first: the CPU build lies on local disk (seconds); any other release
@@ -57,8 +58,8 @@ pip_install --no-build-isolation scikit-sparse
 log "theseus-ai (its setup.py imports torch)"
 pip_install --no-build-isolation theseus-ai
 
-log "ttp and its dev/docs extras"
-pip_install --no-build-isolation -e ".[dev,docs]"
+log "ttp and all its extras (theseus, images, examples, dev, docs)"
+pip_install --no-build-isolation -e ".[all]"
 
 "$venv/bin/python" -c "import torch, theseus, kornia, trimesh, igl, ttp" \
     || { echo "setup: the environment does not import" >&2; exit 1; }

@@ -1,4 +1,4 @@
-"""The import layering of docs/index.rst, checked on the source (imports point down only)."""
+"""The import layering of docs/architecture.rst, checked on the source (imports point down only)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,8 @@ ALLOWED = {
     "data": {"geometry", "solvers", "render", "losses", "metrics"},
     "models": {"geometry", "solvers", "render", "losses", "metrics", "data"},
 }
+#: modules at the package root that every layer may import (they import no layer)
+SHARED = {"_optional", "_io"}
 #: third-party engines confined to one module
 CONFINED = {"theseus": "ttp/solvers/theseus_backend.py"}
 
@@ -62,7 +64,7 @@ def test_imports_point_down() -> None:
         own = rel.parts[0]
         for name, line in _imports(path):
             parts = name.split(".")
-            if parts[0] != "ttp" or len(parts) < 2 or parts[1] == own:
+            if parts[0] != "ttp" or len(parts) < 2 or parts[1] in {own, *SHARED}:
                 continue
             if parts[1] not in ALLOWED[own]:
                 violations.append(f"{path.relative_to(PACKAGE.parent)}:{line} imports {name}")
@@ -92,7 +94,7 @@ def test_low_layers_import_alone(subpackage: str) -> None:
     code = (
         f"import sys, importlib; importlib.import_module('ttp.{subpackage}');"
         "bad = sorted(m for m in sys.modules if m.startswith('ttp.') and "
-        f"m.split('.')[1] not in {sorted(ALLOWED[subpackage] | {subpackage})!r});"
+        f"m.split('.')[1] not in {sorted(ALLOWED[subpackage] | {subpackage} | SHARED)!r});"
         "heavy = sorted(m for m in ('theseus', 'trimesh', 'kornia', 'cv2') if m in sys.modules);"
         "print(bad, heavy); raise SystemExit(1 if bad or heavy else 0)"
     )

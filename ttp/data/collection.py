@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ttp._optional import require
 from ttp.geometry import ShapeError, check_choice, check_tensor
 
 from .synthetic import _as_index, _splitmix64
@@ -257,7 +258,7 @@ class ImageCollection(torch.utils.data.Dataset):
         Returns:
             The sample dict (see the class docstring).
         """
-        import cv2
+        cv2 = require("cv2", "reading the images of an ImageCollection")
 
         index = _as_index(index)
         if not -len(self) <= index < len(self):
@@ -329,7 +330,7 @@ class ImageCollection(torch.utils.data.Dataset):
 def _crop(array: np.ndarray, x0: float, y0: float, side: float, size: int) -> np.ndarray:
     """The square ``[x0, x0 + side] x [y0, y0 + side]`` (pixel-edge coordinates) at size x size,
     zero outside the image; area-averaged when shrinking by a factor of two or more."""
-    import cv2
+    cv2 = require("cv2", "reading the images of an ImageCollection")
 
     factor = max(1, int(side / size))
     inner = size * factor
@@ -391,7 +392,7 @@ def write_image_collection(
         ShapeError: tensors of the wrong or disagreeing shapes.
         ValueError: keypoint names of the wrong length.
     """
-    import cv2
+    cv2 = require("cv2", "write_image_collection")
 
     sizes = check_tensor(samples["image"], "samples['image']", ("B", 3, "H", "W"))
     check_tensor(samples["mask"], "samples['mask']", ("B", "H", "W"), sizes=sizes)

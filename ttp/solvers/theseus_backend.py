@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import torch
 
+from .._optional import require
 from . import _weak_perspective as wp
 from ._inputs import Correspondences
 
@@ -46,7 +47,7 @@ class _SqrtFiniteGrad(torch.autograd.Function):
 
 
 def _cost_function_class():
-    import theseus as th
+    th = require("theseus", 'backend="theseus"')
 
     class WeakPerspectiveReprojection(th.CostFunction):
         """``sqrt(v_i) (u_i - s (R (T_i + B_i c))_xy - t)``, stacked to (B, 2N)."""
@@ -150,7 +151,7 @@ def _cost_function_class():
 
 
 def _levenberg_marquardt_class():
-    import theseus as th
+    th = require("theseus", 'backend="theseus"')
 
     class LevenbergMarquardt(th.LevenbergMarquardt):
         """Theseus' LM, except that one rejected step (error exactly unchanged) does not
@@ -193,7 +194,7 @@ def theseus_solve(
     fixed: tuple[torch.Tensor, torch.Tensor],
 ):
     """Solve with Theseus' LM from the same start as the native backend; returns ``Solved``."""
-    import theseus as th
+    th = require("theseus", 'backend="theseus"')
 
     from ._solve import Solved, initial_state, well_posed
 
