@@ -31,6 +31,7 @@ PUBLIC = {
         "matrix_to_rotation_6d",
         "mesh_edges",
         "normalize_verts",
+        "save_mesh",
         "quaternion_to_axis_angle",
         "quaternion_to_matrix",
         "random_rotation",
@@ -48,11 +49,11 @@ PUBLIC = {
         "vertex_normals",
     ],
     "ttp.solvers": [
-        "PoseDeformOutput",
         "PoseDeformSolver",
-        "PoseSolution",
         "PoseSolver",
         "RidgeDeformSolver",
+        "SolverOutput",
+        "solve_from_keypoints",
     ],
     "ttp.render": [
         "Fragments",

@@ -23,7 +23,7 @@ from ttp.models import (
     object_frame_shapes,
     rigid_factorization,
 )
-from ttp.solvers import PoseDeformOutput, PoseDeformSolver
+from ttp.solvers import PoseDeformSolver, SolverOutput
 
 F64 = torch.float64
 
@@ -195,7 +195,7 @@ def test_model_solve_and_gradients() -> None:
         torch.randn(12, 3, generator=g, dtype=F64), torch.randn(2, 12, 3, generator=g, dtype=F64)
     )
     out = model.solve(points2d)
-    assert isinstance(out, PoseDeformOutput)
+    assert isinstance(out, SolverOutput)
     assert out.rotation.shape == (6, 3, 3) and out.coefficients.shape == (6, 2)
     out.cost.sum().backward()
     for p in (model.template, model.basis):

@@ -103,7 +103,7 @@ def test_alternate_gradient_equals_unrolled_rounds():
         start = perturbed((pose.rotation, pose.translation, pose.scale, u.new_zeros(2, 0)))
         R, t, s, _ = unrolled_newton(start, u, shape, None, v, 0.0, steps=10)
         cam = type(pose.camera)(R, t, s)
-        c = RidgeDeformSolver(0.05)(u, T, B, cam, v)
+        c = RidgeDeformSolver(gamma=0.05)(u, T, B, cam, v).coefficients
     reference = torch.autograd.grad(linear_functional((R, t, s, c)), leaves)
     for a, b in zip(implicit, reference, strict=True):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8)

@@ -32,7 +32,7 @@ from ttp.geometry import (
     geodesic_distance,
     quaternion_to_matrix,
 )
-from ttp.solvers import PoseSolution, PoseSolver
+from ttp.solvers import PoseSolver, SolverOutput
 from ttp.solvers._weak_perspective import closed_form_pose
 
 F64 = torch.float64
@@ -42,6 +42,8 @@ POSE_FIELDS = (
     "rotation",
     "translation",
     "scale",
+    "coefficients",
+    "vertices",
     "projected",
     "cost",
     "converged",
@@ -63,7 +65,7 @@ def assert_in_so3(R: torch.Tensor, atol: float) -> None:
     torch.testing.assert_close(torch.linalg.det(R), torch.ones_like(R[:, 0, 0]), atol=atol, rtol=0)
 
 
-def solution_tensors(sol: PoseSolution) -> tuple[torch.Tensor, ...]:
+def solution_tensors(sol: SolverOutput) -> tuple[torch.Tensor, ...]:
     return sol.rotation, sol.translation, sol.scale, sol.projected, sol.cost
 
 
@@ -75,11 +77,13 @@ def solution_tensors(sol: PoseSolution) -> tuple[torch.Tensor, ...]:
 def test_output_fields_shapes_dtype_device(dtype, device):
     p = small_problem(dtype, batch=3, n=10).to(dtype, device)
     sol = PoseSolver()(p.points2d, p.template, p.visibility)
-    assert tuple(f.name for f in dataclasses.fields(PoseSolution)) == POSE_FIELDS
+    assert tuple(f.name for f in dataclasses.fields(SolverOutput)) == POSE_FIELDS
     shapes = {
         "rotation": (3, 3, 3),
         "translation": (3, 2),
         "scale": (3,),
+        "coefficients": (3, 0),
+        "vertices": (3, 10, 3),
         "projected": (3, 10, 2),
         "cost": (3,),
         "converged": (3,),
@@ -562,18 +566,7 @@ def test_error_shapes(pose_inputs, which, make, match):
         (0, lambda x: x.tolist(), TypeError, r"points2d: expected a torch.Tensor, got list"),
         (1, lambda x: x.numpy(), TypeError, r"template: expected a torch.Tensor, got ndarray"),
         (0, lambda x: x.long(), TypeError, r"points2d: expected a floating-point tensor"),
-        (
-            1,
-            lambda x: x.float(),
-            TypeError,
-            r"template: expected dtype torch.float64 on cpu like points2d, got torch.float32",
-        ),
-        (
-            2,
-            lambda x: x.float(),
-            TypeError,
-            r"visibility: expected dtype torch.float64 on cpu like points2d",
-        ),
+        (1, lambda x: x.long(), TypeError, r"template: expected a floating-point tensor"),
         (
             0,
             lambda x: x.index_fill(1, torch.tensor([0]), float("nan")),

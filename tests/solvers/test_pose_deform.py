@@ -26,7 +26,7 @@ from solver_references import objective_torch, scipy_multistart
 from torch.autograd import gradcheck
 
 from ttp.geometry import ShapeError, WeakPerspectiveCamera, geodesic_distance
-from ttp.solvers import PoseDeformOutput, PoseDeformSolver, PoseSolver, RidgeDeformSolver
+from ttp.solvers import PoseDeformSolver, PoseSolver, RidgeDeformSolver, SolverOutput
 
 F64 = torch.float64
 DEG = math.pi / 180
@@ -42,6 +42,8 @@ DESIGN_FIELDS = (
     "converged",
 )
 FLOAT_FIELDS = DESIGN_FIELDS[:-1]
+#: every field of SolverOutput (iterations can differ between batched and looped solves)
+OUTPUT_FIELDS = (*DESIGN_FIELDS, "iterations")
 THESEUS_NUMPY_WARNING = "ignore:__array__ implementation doesn't accept a copy:DeprecationWarning"
 
 
@@ -51,7 +53,7 @@ def small(dtype=F64, *, batch=3, n=12, k=2, noise=0.02, seed=0):
     )
 
 
-def float_outputs(out: PoseDeformOutput) -> tuple[torch.Tensor, ...]:
+def float_outputs(out: SolverOutput) -> tuple[torch.Tensor, ...]:
     return tuple(getattr(out, name) for name in FLOAT_FIELDS)
 
 
@@ -68,7 +70,7 @@ def paper_loop(u, T, basis, v, *, gamma, n_iters, scale="joint"):
     for _ in range(n_iters):
         shape = T + torch.einsum("knd,bk->bnd", basis, c)
         pose = PoseSolver(scale=scale)(u, shape, v)
-        c = RidgeDeformSolver(gamma)(u, T, basis, pose.camera, v)
+        c = RidgeDeformSolver(gamma=gamma)(u, T, basis, pose.camera, v).coefficients
     return pose, c
 
 
@@ -78,8 +80,8 @@ def paper_loop(u, T, basis, v, *, gamma, n_iters, scale="joint"):
 
 
 def test_output_fields_are_the_design_contract():
-    assert tuple(f.name for f in dataclasses.fields(PoseDeformOutput)) == DESIGN_FIELDS
-    assert dataclasses.is_dataclass(PoseDeformOutput)
+    assert tuple(f.name for f in dataclasses.fields(SolverOutput)) == OUTPUT_FIELDS
+    assert dataclasses.is_dataclass(SolverOutput)
     out = PoseDeformSolver()(*small().inputs())
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.cost = out.cost
@@ -629,7 +631,9 @@ def test_theseus_robustness_identifiable_basis(theseus_backend):
             {"init": "zero"},
             r"init: expected one of 'closed_form', 'random', 'identity', got 'zero'",
         ),
-        ({"n_iters": 0}, r"n_iters: expected a positive int, got 0"),
+        ({"n_iters": 0, "method": "alternate"}, r"n_iters: expected a positive int, got 0"),
+        ({"n_iters": True, "method": "alternate"}, r"n_iters: expected a positive int"),
+        ({"n_iters": 4}, r'n_iters: only the "alternate" method has rounds'),
         ({"max_iters": 0}, r"max_iters: expected a positive int, got 0"),
         ({"max_iters": 3.0}, r"max_iters: expected a positive int, got 3.0"),
     ],
@@ -637,6 +641,33 @@ def test_theseus_robustness_identifiable_basis(theseus_backend):
 def test_error_options(kwargs, match):
     with pytest.raises(ValueError, match=match):
         PoseDeformSolver(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: PoseDeformSolver(1e-2),
+        lambda: PoseSolver("std"),
+        lambda: RidgeDeformSolver(1e-2),
+    ],
+    ids=["PoseDeformSolver", "PoseSolver", "RidgeDeformSolver"],
+)
+def test_options_are_keyword_only(make):
+    """``PoseDeformSolver(1e-2)`` meant gamma and used to fail on n_iters; now Python names it."""
+    with pytest.raises(TypeError, match="positional argument"):
+        make()
+
+
+@pytest.mark.parametrize("method", ["joint", "alternate"])
+def test_iterations_reported(method):
+    """Iterations per sample: at least one LM step each, summed over the rounds when
+    alternating; a solve limited to 2 steps per pose solve reports no more than that."""
+    p = small(batch=3)
+    rounds = {"n_iters": 3} if method == "alternate" else {}
+    out = PoseDeformSolver(method=method, **rounds)(*p.inputs())
+    assert out.iterations.dtype == torch.int64 and (out.iterations >= 1).all()
+    capped = PoseDeformSolver(method=method, max_iters=2, **rounds)(*p.inputs())
+    assert (capped.iterations <= 2 * rounds.get("n_iters", 1)).all()
 
 
 @pytest.fixture
@@ -728,15 +759,8 @@ def _nan_at_first(x: torch.Tensor) -> torch.Tensor:
         ),
         ("template", lambda x: x.numpy(), TypeError, r"template: expected a torch.Tensor"),
         ("points2d", lambda x: x.long(), TypeError, r"points2d: expected a floating-point tensor"),
-        ("visibility", lambda x: x > 0.5, TypeError, r"visibility: expected a floating-point"),
-        (
-            "template",
-            lambda x: x.float(),
-            TypeError,
-            r"template: expected dtype torch.float64 on cpu like points2d, got torch.float32",
-        ),
-        ("basis", lambda x: x.float(), TypeError, r"basis: expected dtype torch.float64"),
-        ("visibility", lambda x: x.float(), TypeError, r"visibility: expected dtype torch.float64"),
+        ("visibility", lambda x: x.long(), TypeError, r"visibility: expected a floating-point"),
+        ("basis", lambda x: x.int(), TypeError, r"basis: expected a floating-point"),
         (
             "points2d",
             _nan_at_first,
@@ -784,7 +808,6 @@ def test_error_types_and_values(inputs, name, make, error, match):
             ShapeError,
             r"gamma: expected a float, a 0-d tensor or shape \(2,\), got \(2, 1\)",
         ),
-        (torch.tensor(0.1), TypeError, r"gamma: expected dtype torch.float64 on cpu like points2d"),
         (torch.tensor(1), TypeError, r"gamma: expected a floating-point tensor"),
     ],
     ids=[
@@ -796,7 +819,6 @@ def test_error_types_and_values(inputs, name, make, error, match):
         "inf-tensor",
         "wrong-length",
         "2d",
-        "float32-tensor",
         "int-tensor",
     ],
 )

@@ -36,7 +36,7 @@ def problem(dtype=F64, *, batch=3, n=15, k=3, noise=0.02, seed=0):
 def test_matches_lstsq_of_stacked_system(dtype, gamma, weighted):
     p = problem(dtype)
     v = p.visibility if weighted else None
-    c = RidgeDeformSolver(gamma)(p.points2d, p.template, p.basis, p.camera, v)
+    c = RidgeDeformSolver(gamma=gamma)(p.points2d, p.template, p.basis, p.camera, v).coefficients
     expected = ridge_lstsq(p.points2d, p.template, p.basis, *p.camera_tuple(), v, gamma)
     rtol = 1e-10 if dtype == F64 else 2e-4
     np.testing.assert_allclose(c.double().numpy(), expected, rtol=rtol, atol=rtol)
@@ -49,7 +49,7 @@ def test_matches_lstsq_with_batched_template_basis_and_gamma():
     T = p.template + 0.1 * torch.randn(3, *p.template.shape, generator=g, dtype=F64)
     basis = p.basis + 0.1 * torch.randn(3, *p.basis.shape, generator=g, dtype=F64)
     gamma = torch.tensor([0.0, 0.05, 2.0], dtype=F64)
-    c = RidgeDeformSolver(gamma)(p.points2d, T, basis, p.camera, p.visibility)
+    c = RidgeDeformSolver(gamma=gamma)(p.points2d, T, basis, p.camera, p.visibility).coefficients
     for b in range(3):
         expected = ridge_lstsq(
             p.points2d[b : b + 1],
@@ -66,7 +66,9 @@ def test_is_the_minimiser_of_the_objective():
     """The gradient of l in c vanishes at the solution, and l grows in every direction."""
     p = problem()
     gamma = 0.05
-    c = RidgeDeformSolver(gamma)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+    c = RidgeDeformSolver(gamma=gamma)(
+        p.points2d, p.template, p.basis, p.camera, p.visibility
+    ).coefficients
     c = c.detach().requires_grad_()
     args = (p.points2d, p.template, p.basis, p.visibility, gamma)
     cost = objective_torch(p.rotation, p.translation, p.scale, c, *args)
@@ -84,7 +86,7 @@ def test_noise_free_recovers_coefficients_exactly(dtype):
     T = random_points(40, generator=g)
     basis = 0.2 * torch.randn(4, 40, 3, generator=g, dtype=F64)
     p = deform_problem(16, T, basis, generator=g, dtype=dtype, coefficient_std=2.0)
-    c = RidgeDeformSolver(0.0)(p.points2d, p.template, p.basis, p.camera)
+    c = RidgeDeformSolver(gamma=0.0)(p.points2d, p.template, p.basis, p.camera).coefficients
     atol = 1e-10 if dtype == F64 else 1e-3
     torch.testing.assert_close(c, p.coefficients, atol=atol, rtol=0)
 
@@ -99,7 +101,7 @@ def test_property_matches_lstsq(gamma, seed, k, invisible):
     g = torch.Generator().manual_seed(seed)
     p = small_deform_problem(2, 12, k, generator=g, noise=0.05)
     v = p.visibility * (torch.rand(p.visibility.shape, generator=g, dtype=F64) > invisible)
-    c = RidgeDeformSolver(gamma)(p.points2d, p.template, p.basis, p.camera, v)
+    c = RidgeDeformSolver(gamma=gamma)(p.points2d, p.template, p.basis, p.camera, v).coefficients
     expected = ridge_lstsq(p.points2d, p.template, p.basis, *p.camera_tuple(), v, gamma)
     np.testing.assert_allclose(c.numpy(), expected, rtol=1e-7, atol=1e-9)
 
@@ -113,7 +115,7 @@ def test_invisible_mode_without_ridge_is_finite():
     v = p.visibility.clone()
     v[:, 6:] = 0.0
     u = p.points2d.clone().requires_grad_()
-    c = RidgeDeformSolver(0.0)(u, p.template, basis, p.camera, v)
+    c = RidgeDeformSolver(gamma=0.0)(u, p.template, basis, p.camera, v).coefficients
     assert torch.isfinite(c).all()
     assert c[:, 1].abs().max() < 1e-6
     c.sum().backward()
@@ -124,7 +126,7 @@ def test_all_invisible_is_finite_and_zero():
     p = problem(batch=2)
     leaves = [x.clone().requires_grad_() for x in (p.points2d, p.template, p.basis)]
     v = torch.zeros_like(p.visibility, requires_grad=True)
-    c = RidgeDeformSolver(0.0)(*leaves, p.camera, v)
+    c = RidgeDeformSolver(gamma=0.0)(*leaves, p.camera, v).coefficients
     assert torch.isfinite(c).all() and c.abs().max() == 0
     c.sum().backward()
     for x in (*leaves, v):
@@ -138,46 +140,68 @@ def test_all_invisible_is_finite_and_zero():
 
 def test_shape_dtype_device(dtype, device):
     p = problem(dtype, batch=4, k=3).to(dtype, device)
-    c = RidgeDeformSolver(0.1)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+    c = RidgeDeformSolver(gamma=0.1)(
+        p.points2d, p.template, p.basis, p.camera, p.visibility
+    ).coefficients
     assert c.shape == (4, 3)
     assert c.dtype == dtype and c.device == device
 
 
 def test_batched_equals_looped(dtype, tol):
     p = problem(dtype, batch=5)
-    c = RidgeDeformSolver(0.05)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+    c = RidgeDeformSolver(gamma=0.05)(
+        p.points2d, p.template, p.basis, p.camera, p.visibility
+    ).coefficients
     for b in range(5):
         cam = WeakPerspectiveCamera(*(x[b : b + 1] for x in p.camera_tuple()))
-        alone = RidgeDeformSolver(0.05)(
+        alone = RidgeDeformSolver(gamma=0.05)(
             p.points2d[b : b + 1], p.template, p.basis, cam, p.visibility[b : b + 1]
-        )
+        ).coefficients
         torch.testing.assert_close(c[b : b + 1], alone, **tol)
 
 
 def test_unbatched_and_expanded_template_and_basis_agree(dtype, tol):
     p = problem(dtype, batch=3)
-    solver = RidgeDeformSolver(0.05)
-    c = solver(p.points2d, p.template, p.basis, p.camera, p.visibility)
+    solver = RidgeDeformSolver(gamma=0.05)
+    c = solver(p.points2d, p.template, p.basis, p.camera, p.visibility).coefficients
     c_b = solver(
         p.points2d,
         p.template.expand(3, *p.template.shape),
         p.basis.expand(3, *p.basis.shape),
         p.camera,
         p.visibility,
-    )
+    ).coefficients
     torch.testing.assert_close(c, c_b, **tol)
+
+
+def test_output_has_the_fields_of_every_solver(dtype, tol):
+    """The SolverOutput of the ridge solve: the given camera, the deformed template, its
+    projection and the objective there, zero iterations, converged."""
+    p = problem(dtype, batch=3)
+    out = RidgeDeformSolver(gamma=0.05)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+    torch.testing.assert_close(out.rotation, p.camera.rotation)
+    vertices = p.template + torch.einsum("bk,knd->bnd", out.coefficients, p.basis)
+    torch.testing.assert_close(out.vertices, vertices, **tol)
+    torch.testing.assert_close(out.projected, p.camera.project(vertices), **tol)
+    residual = (p.visibility * ((out.projected - p.points2d) ** 2).sum(-1)).sum(-1)
+    torch.testing.assert_close(out.cost, residual + 0.05 * (out.coefficients**2).sum(-1), **tol)
+    assert out.iterations.tolist() == [0, 0, 0] and out.converged.all()
 
 
 def test_float32_matches_float64():
     p = problem()
-    c64 = RidgeDeformSolver(0.05)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+    c64 = RidgeDeformSolver(gamma=0.05)(
+        p.points2d, p.template, p.basis, p.camera, p.visibility
+    ).coefficients
     q = p.to(torch.float32)
-    c32 = RidgeDeformSolver(0.05)(q.points2d, q.template, q.basis, q.camera, q.visibility)
+    c32 = RidgeDeformSolver(gamma=0.05)(
+        q.points2d, q.template, q.basis, q.camera, q.visibility
+    ).coefficients
     torch.testing.assert_close(c32.double(), c64, atol=1e-4, rtol=1e-4)
 
 
 def test_is_a_module_without_parameters():
-    solver = RidgeDeformSolver(0.1)
+    solver = RidgeDeformSolver(gamma=0.1)
     assert isinstance(solver, torch.nn.Module)
     assert list(solver.parameters()) == []
 
@@ -206,7 +230,9 @@ def test_gradcheck_every_input():
     ]
 
     def fn(u, T, B, v, R, t, s, gamma):
-        return RidgeDeformSolver(gamma)(u, T, B, WeakPerspectiveCamera(R, t, s), v)
+        return RidgeDeformSolver(gamma=gamma)(
+            u, T, B, WeakPerspectiveCamera(R, t, s), v
+        ).coefficients
 
     assert gradcheck(fn, inputs)
 
@@ -216,7 +242,9 @@ def test_gradcheck_per_sample_gamma():
     gamma = torch.tensor([0.01, 0.5], dtype=F64, requires_grad=True)
 
     def fn(gamma):
-        return RidgeDeformSolver(gamma)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+        return RidgeDeformSolver(gamma=gamma)(
+            p.points2d, p.template, p.basis, p.camera, p.visibility
+        ).coefficients
 
     assert gradcheck(fn, (gamma,))
 
@@ -250,13 +278,16 @@ def test_error_camera_batch_mismatch(ridge_inputs):
         RidgeDeformSolver()(p.points2d, p.template, p.basis, cam, p.visibility)
 
 
-def test_error_camera_dtype_mismatch(ridge_inputs):
-    """A float32 camera with float64 points must be refused naming the camera (not fail deep
-    inside the solve with a bare RuntimeError)."""
+def test_camera_of_another_dtype_is_cast(ridge_inputs):
+    """A float32 camera with float64 points is cast to float64 like the other inputs (it used
+    to fail deep inside the solve with a bare RuntimeError)."""
     p = ridge_inputs
-    cam = WeakPerspectiveCamera(*(x.float() for x in p.camera_tuple()))
-    with pytest.raises(TypeError, match=r"camera"):
-        RidgeDeformSolver()(p.points2d, p.template, p.basis, cam, p.visibility)
+    cam32 = WeakPerspectiveCamera(*(x.float() for x in p.camera_tuple()))
+    cam64 = WeakPerspectiveCamera(*(x.float().double() for x in p.camera_tuple()))
+    a = RidgeDeformSolver()(p.points2d, p.template, p.basis, cam32, p.visibility)
+    b = RidgeDeformSolver()(p.points2d, p.template, p.basis, cam64, p.visibility)
+    assert a.coefficients.dtype == torch.float64
+    torch.testing.assert_close(a.coefficients, b.coefficients, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize(
@@ -297,14 +328,14 @@ def test_error_shapes(ridge_inputs, name, make, match):
 def test_error_gamma_invalid_float(ridge_inputs, gamma):
     p = ridge_inputs
     with pytest.raises(ValueError, match=r"gamma: expected a (finite )?non-negative ridge weight"):
-        RidgeDeformSolver(gamma)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+        RidgeDeformSolver(gamma=gamma)(p.points2d, p.template, p.basis, p.camera, p.visibility)
 
 
 def test_error_gamma_negative_tensor(ridge_inputs):
     p = ridge_inputs
     gamma = torch.tensor([0.1, -0.1], dtype=F64)
     with pytest.raises(ValueError, match=r"gamma: expected a (finite )?non-negative ridge weight"):
-        RidgeDeformSolver(gamma)(p.points2d, p.template, p.basis, p.camera, p.visibility)
+        RidgeDeformSolver(gamma=gamma)(p.points2d, p.template, p.basis, p.camera, p.visibility)
 
 
 def test_error_values(ridge_inputs):

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from ttp.geometry.validation import ShapeError, check_choice, check_tensor
-from ttp.solvers import PoseDeformOutput, PoseDeformSolver
+from ttp.solvers import PoseDeformSolver, SolverOutput
 
 __all__ = [
     "DeformableShapeModel",
@@ -137,13 +137,13 @@ def _normalized_basis(basis: torch.Tensor, template: torch.Tensor, gauge_fix: bo
     return modes.reshape(k, n, 3)
 
 
-def object_frame_shapes(output: PoseDeformOutput) -> torch.Tensor:
+def object_frame_shapes(output: SolverOutput) -> torch.Tensor:
     r"""(B, N, 3) each image's solved shape in the object frame, in the units of the image
     points: :math:`s\,(X - \bar X)`, the scale applied and the centroid (over all N points)
     removed.
 
     Args:
-        output: a :class:`~ttp.solvers.PoseDeformOutput`.
+        output: a :class:`~ttp.solvers.SolverOutput`.
 
     Returns:
         (B, N, 3) the scaled, centred shapes :math:`s_b (X_{bi} - \bar X_b)`.
@@ -153,19 +153,19 @@ def object_frame_shapes(output: PoseDeformOutput) -> torch.Tensor:
         >>> object_frame_shapes(out).shape
         torch.Size([2, 6, 3])
     """
-    if not isinstance(output, PoseDeformOutput):
-        raise TypeError(f"output: expected a PoseDeformOutput, got {type(output).__name__}")
+    if not isinstance(output, SolverOutput):
+        raise TypeError(f"output: expected a SolverOutput, got {type(output).__name__}")
     verts = output.vertices - output.vertices.mean(1, keepdim=True)
     return output.scale[:, None, None] * verts
 
 
-def camera_frame_shapes(output: PoseDeformOutput) -> torch.Tensor:
+def camera_frame_shapes(output: SolverOutput) -> torch.Tensor:
     r"""(B, N, 3) each image's solved shape in the camera frame: x, y the projections
     :math:`s\,(R X)_{xy} + t` (the image points up to the residual), z the depth
     :math:`s\,(R X)_z` of the weak-perspective camera (:doc:`/conventions`).
 
     Args:
-        output: a :class:`~ttp.solvers.PoseDeformOutput`.
+        output: a :class:`~ttp.solvers.SolverOutput`.
 
     Returns:
         (B, N, 3) image x, image y and depth of every point.
@@ -176,8 +176,8 @@ def camera_frame_shapes(output: PoseDeformOutput) -> torch.Tensor:
         >>> torch.equal(cam[..., :2], out.projected)
         True
     """
-    if not isinstance(output, PoseDeformOutput):
-        raise TypeError(f"output: expected a PoseDeformOutput, got {type(output).__name__}")
+    if not isinstance(output, SolverOutput):
+        raise TypeError(f"output: expected a SolverOutput, got {type(output).__name__}")
     depth = output.camera.depth(output.vertices)
     return torch.cat([output.projected, depth[..., None]], -1)
 
@@ -576,9 +576,7 @@ class DeformableShapeModel(nn.Module):
         """
         return _normalized_basis(self.basis, self.normalized_template(), self.gauge_fix)
 
-    def solve(
-        self, points2d: torch.Tensor, visibility: torch.Tensor | None = None
-    ) -> PoseDeformOutput:
+    def solve(self, points2d: torch.Tensor, visibility: torch.Tensor | None = None) -> SolverOutput:
         """Solve every image's camera and coefficients (differentiable in the parameters).
 
         Args:
@@ -587,7 +585,7 @@ class DeformableShapeModel(nn.Module):
             visibility: (B, P) weights in [0, 1], or None for all ones.
 
         Returns:
-            The solver's :class:`~ttp.solvers.PoseDeformOutput` for the normalised template
+            The solver's :class:`~ttp.solvers.SolverOutput` for the normalised template
             and basis.
         """
         if visibility is not None:
@@ -598,7 +596,7 @@ class DeformableShapeModel(nn.Module):
 
     def forward(
         self, points2d: torch.Tensor, visibility: torch.Tensor | None = None
-    ) -> PoseDeformOutput:
+    ) -> SolverOutput:
         """The same as :meth:`solve`."""
         return self.solve(points2d, visibility)
 
@@ -638,7 +636,7 @@ class FitHistory:
 
 
 def _lifted_residual_modes(
-    output: PoseDeformOutput, points2d: torch.Tensor, visibility: torch.Tensor, count: int
+    output: SolverOutput, points2d: torch.Tensor, visibility: torch.Tensor, count: int
 ) -> torch.Tensor:
     r"""(count, P, 3) the leading principal components of the residuals lifted to the object
     frame, :math:`R_f^\top [r_f; 0] / s_f` (visibility-weighted)."""

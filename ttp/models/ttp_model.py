@@ -59,7 +59,9 @@ class TTP(MeshReconstructor):
     The solver is the attribute ``solver`` (it has no parameters); replace it to change
     the test-time solve, e.g. ``model.solver = PoseDeformSolver(method="alternate",
     n_iters=2)``. The default is the paper's: four rounds of the alternation, ridge weight
-    ``1e-2``.
+    ``1e-2``, so that the model's figures compare with the paper's. It differs from
+    :class:`~ttp.solvers.PoseDeformSolver`'s own default, the joint solve, which reaches the
+    joint minimum of the same objective (``PoseDeformSolver(gamma=1e-2)`` uses it).
 
     Args:
         template: (N, 3) template vertices, normalised (zero mean, unit RMS radius).

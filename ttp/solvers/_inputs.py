@@ -83,6 +83,15 @@ def _check_finite(x: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name}: expected finite values, got NaN or Inf")
 
 
+def _cast(x: object, dtype: torch.dtype) -> object:
+    """A floating tensor of another dtype, or a bool one, as ``dtype``; anything else as is
+    (for the checks to name)."""
+    if isinstance(x, torch.Tensor) and x.dtype != dtype:
+        if x.is_floating_point() or x.dtype == torch.bool:
+            return x.to(dtype)
+    return x
+
+
 def prepare(
     points2d: torch.Tensor,
     template: torch.Tensor,
@@ -92,11 +101,17 @@ def prepare(
     *,
     check_values: bool,
 ) -> Correspondences:
-    """Check shapes, dtypes and devices and broadcast template, basis and visibility."""
+    """Check shapes, dtypes and devices and broadcast template, basis and visibility.
+
+    ``points2d`` sets the dtype: template, basis, visibility and a tensor gamma of another
+    floating dtype are cast to it (differentiably), and a bool visibility becomes 0/1 weights.
+    """
     sizes = check_tensor(points2d, "points2d", ("B", "N", 2))
+    dtype, device = points2d.dtype, points2d.device
+    template, basis, visibility = (_cast(x, dtype) for x in (template, basis, visibility))
+    gamma = _cast(gamma, dtype)
     _check_unbatched_or_batched(template, "template", ("N", 3), sizes)
     batch, n = sizes["B"], sizes["N"]
-    dtype, device = points2d.dtype, points2d.device
     named = {"template": template}
     if basis is not None:
         _check_unbatched_or_batched(basis, "basis", ("K", "N", 3), sizes)

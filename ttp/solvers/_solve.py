@@ -8,6 +8,7 @@ from typing import NamedTuple
 
 import torch
 
+from ttp._optional import require
 from ttp.geometry import random_rotation
 from ttp.geometry.validation import check_choice
 
@@ -35,6 +36,8 @@ class SolveOptions:
         check_choice(self.scale, "scale", SCALE_MODES)
         check_choice(self.backend, "backend", BACKENDS)
         check_choice(self.init, "init", INITS)
+        if self.backend == "theseus":
+            require("theseus", 'backend="theseus"')  # fail at construction, naming the extra
         if not isinstance(self.max_iters, int) or self.max_iters < 1:
             raise ValueError(f"max_iters: expected a positive int, got {self.max_iters!r}")
         if self.tol is not None and not (isinstance(self.tol, (int, float)) and self.tol >= 0):

@@ -2,8 +2,6 @@ r"""The rigid weak-perspective pose from 2D-3D correspondences: :class:`PoseSolv
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
@@ -11,36 +9,9 @@ from ttp.geometry import WeakPerspectiveCamera
 
 from ._inputs import prepare
 from ._solve import SolveOptions, solve
+from .output import SolverOutput
 
-__all__ = ["PoseSolution", "PoseSolver"]
-
-
-@dataclass(frozen=True)
-class PoseSolution:
-    """The output of :class:`PoseSolver`.
-
-    Attributes:
-        rotation: (B, 3, 3) object-to-camera rotations.
-        translation: (B, 2) translations, NDC.
-        scale: (B,) scales (positive).
-        projected: (B, N, 2) projections of the 3D points.
-        cost: (B,) the weighted squared reprojection error at the solution.
-        converged: (B,) bool: the solve met its tolerance and the problem was well posed.
-        iterations: (B,) int64 Levenberg-Marquardt iterations taken.
-    """
-
-    rotation: torch.Tensor
-    translation: torch.Tensor
-    scale: torch.Tensor
-    projected: torch.Tensor
-    cost: torch.Tensor
-    converged: torch.Tensor
-    iterations: torch.Tensor
-
-    @property
-    def camera(self) -> WeakPerspectiveCamera:
-        """The solution as a :class:`~ttp.geometry.WeakPerspectiveCamera`."""
-        return WeakPerspectiveCamera(self.rotation, self.translation, self.scale)
+__all__ = ["PoseSolver"]
 
 
 class PoseSolver(nn.Module):
@@ -49,14 +20,14 @@ class PoseSolver(nn.Module):
     Minimises, per sample,
 
     .. math::
-        \sum_i w_i \,\| u_i - (s\,(R X_i)_{xy} + t) \|^2
+        \sum_i v_i \,\| u_i - (s\,(R T_i)_{xy} + t) \|^2
 
     over :math:`R \in SO(3)`, :math:`t \in \mathbb{R}^2`, :math:`s > 0`: a closed-form start
     (the weighted affine camera fit projected onto scaled rotations, exact on noise-free data)
     refined by Levenberg-Marquardt on :math:`SO(3) \times \mathbb{R}^2 \times \mathbb{R}_+` with
     analytic Jacobians and per-sample damping and stopping. The backward is implicit: one
     linear solve with the exact Hessian at the solution, so gradients reach ``points2d``,
-    ``points3d`` and ``weights``.
+    ``template`` and ``visibility``.
 
     Args:
         scale: ``"joint"`` solves translation and scale with the rotation; ``"std"`` fixes them
@@ -70,7 +41,7 @@ class PoseSolver(nn.Module):
         tol: stop when the Newton decrement (the predicted decrease) falls below it relative
             to the cost (default ``10 eps`` of the dtype); Theseus' relative error tolerance
             with ``backend="theseus"``.
-        check_values: also check the inputs are finite and weights in [0, 1] (reads values).
+        check_values: also check the inputs are finite and visibilities in [0, 1] (reads values).
         generator: the random generator for ``init="random"``.
 
     Example:
@@ -87,6 +58,7 @@ class PoseSolver(nn.Module):
 
     def __init__(
         self,
+        *,
         scale: str = "joint",
         backend: str = "native",
         init: str = "closed_form",
@@ -102,29 +74,33 @@ class PoseSolver(nn.Module):
     def forward(
         self,
         points2d: torch.Tensor,
-        points3d: torch.Tensor,
-        weights: torch.Tensor | None = None,
-    ) -> PoseSolution:
+        template: torch.Tensor,
+        visibility: torch.Tensor | None = None,
+    ) -> SolverOutput:
         """Solve.
 
         Args:
-            points2d: (B, N, 2) image points, NDC.
-            points3d: (N, 3) or (B, N, 3) object-frame points.
-            weights: (B, N) weights in [0, 1] (visibilities); None for all ones.
+            points2d: (B, N, 2) image points, NDC. Its dtype is the solve's: the other
+                inputs of another floating dtype are cast to it.
+            template: (N, 3) or (B, N, 3) object-frame points.
+            visibility: (B, N) weights in [0, 1] (bool: 0 or 1), or None for all ones.
 
         Returns:
-            The :class:`PoseSolution`.
+            The :class:`~ttp.solvers.SolverOutput` (``coefficients`` (B, 0), ``vertices`` the
+            template).
         """
-        data = prepare(points2d, points3d, None, weights, 0.0, check_values=self.check_values)
+        data = prepare(points2d, template, None, visibility, 0.0, check_values=self.check_values)
         out = solve(data, self.options)
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
         points = data.deform(out.coefficients)
         projected = camera.project(points)
         cost = data.objective(projected, out.coefficients)
-        return PoseSolution(
+        return SolverOutput(
             out.rotation,
             out.translation,
             out.scale,
+            out.coefficients,
+            points,
             projected,
             cost,
             out.converged,

@@ -2,8 +2,6 @@ r"""The pose-and-deformation layer of TTP: :class:`PoseDeformSolver`."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
@@ -12,40 +10,11 @@ from ttp.geometry.validation import check_choice
 
 from ._inputs import Correspondences, prepare
 from ._solve import SolveOptions, ridge_coefficients, solve
+from .output import SolverOutput
 
-__all__ = ["PoseDeformOutput", "PoseDeformSolver"]
+__all__ = ["PoseDeformSolver"]
 
 METHODS = ("joint", "alternate")
-
-
-@dataclass(frozen=True)
-class PoseDeformOutput:
-    """The output of :class:`PoseDeformSolver` (its public contract: see :doc:`/solvers`).
-
-    Attributes:
-        rotation: (B, 3, 3) object-to-camera rotations, in SO(3).
-        translation: (B, 2) translations, NDC.
-        scale: (B,) scales (positive).
-        coefficients: (B, K) deformation coefficients (K = 0 when rigid).
-        vertices: (B, N, 3) ``template + basis @ coefficients``, object frame.
-        projected: (B, N, 2) weak-perspective projection of ``vertices``.
-        cost: (B,) the value of the objective at the solution.
-        converged: (B,) bool: the solve met its tolerance and the problem was well posed.
-    """
-
-    rotation: torch.Tensor
-    translation: torch.Tensor
-    scale: torch.Tensor
-    coefficients: torch.Tensor
-    vertices: torch.Tensor
-    projected: torch.Tensor
-    cost: torch.Tensor
-    converged: torch.Tensor
-
-    @property
-    def camera(self) -> WeakPerspectiveCamera:
-        """The solved cameras as a :class:`~ttp.geometry.WeakPerspectiveCamera`."""
-        return WeakPerspectiveCamera(self.rotation, self.translation, self.scale)
 
 
 class PoseDeformSolver(nn.Module):
@@ -73,7 +42,8 @@ class PoseDeformSolver(nn.Module):
       It need not reach the joint minimum.
 
     Args:
-        n_iters: rounds of the ``"alternate"`` method (the paper's 4); unused by ``"joint"``.
+        n_iters: rounds of the ``"alternate"`` method (default 4, the paper's); an error with
+            ``"joint"``, which has no rounds.
         gamma: the ridge weight (a float, or a tensor to learn it).
         method: ``"joint"`` or ``"alternate"``.
         scale: ``"joint"`` (solve translation and scale) or ``"std"`` (fix them to the mean and
@@ -104,7 +74,8 @@ class PoseDeformSolver(nn.Module):
 
     def __init__(
         self,
-        n_iters: int = 4,
+        *,
+        n_iters: int | None = None,
         gamma: float | torch.Tensor = 1e-2,
         method: str = "joint",
         scale: str = "joint",
@@ -117,7 +88,13 @@ class PoseDeformSolver(nn.Module):
     ) -> None:
         super().__init__()
         check_choice(method, "method", METHODS)
-        if not isinstance(n_iters, int) or n_iters < 1:
+        if method == "joint" and n_iters is not None:
+            raise ValueError(
+                f'n_iters: only the "alternate" method has rounds, got n_iters={n_iters!r} '
+                'with method="joint"'
+            )
+        n_iters = 4 if n_iters is None else n_iters
+        if isinstance(n_iters, bool) or not isinstance(n_iters, int) or n_iters < 1:
             raise ValueError(f"n_iters: expected a positive int, got {n_iters!r}")
         self.options = SolveOptions(scale, backend, init, max_iters, tol, generator)
         self.n_iters = n_iters
@@ -131,26 +108,28 @@ class PoseDeformSolver(nn.Module):
         template: torch.Tensor,
         basis: torch.Tensor | None = None,
         visibility: torch.Tensor | None = None,
-    ) -> PoseDeformOutput:
+    ) -> SolverOutput:
         """Solve.
 
         Args:
-            points2d: (B, N, 2) image points, NDC.
+            points2d: (B, N, 2) image points, NDC. Its dtype is the solve's: the other
+                inputs of another floating dtype are cast to it.
             template: (N, 3) or (B, N, 3) template vertices.
             basis: (K, N, 3) or (B, K, N, 3) deformation basis, or None (rigid, K = 0).
-            visibility: (B, N) weights in [0, 1], or None for all ones.
+            visibility: (B, N) weights in [0, 1] (bool: 0 or 1), or None for all ones.
 
         Returns:
-            The :class:`PoseDeformOutput`.
+            The :class:`~ttp.solvers.SolverOutput`.
         """
         data = prepare(
             points2d, template, basis, visibility, self.gamma, check_values=self.check_values
         )
         if self.method == "joint" or data.num_modes == 0:
             out = solve(data, self.options)
-            c, converged = out.coefficients, out.converged
+            c, converged, iterations = out.coefficients, out.converged, out.iterations
         else:
             c = data.points2d.new_zeros(data.points2d.shape[0], data.num_modes)
+            iterations = 0
             for _ in range(self.n_iters):
                 rigid = Correspondences(
                     data.points2d,
@@ -161,11 +140,20 @@ class PoseDeformSolver(nn.Module):
                 )
                 out = solve(rigid, self.options)
                 c = ridge_coefficients(data, out.rotation, out.translation, out.scale)
+                iterations = iterations + out.iterations
             converged = out.converged
         vertices = data.deform(c)
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
         projected = camera.project(vertices)
         cost = data.objective(projected, c)
-        return PoseDeformOutput(
-            out.rotation, out.translation, out.scale, c, vertices, projected, cost, converged
+        return SolverOutput(
+            out.rotation,
+            out.translation,
+            out.scale,
+            c,
+            vertices,
+            projected,
+            cost,
+            converged,
+            iterations,
         )

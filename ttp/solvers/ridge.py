@@ -9,6 +9,7 @@ from ttp.geometry import WeakPerspectiveCamera
 
 from ._inputs import prepare
 from ._solve import ridge_coefficients
+from .output import SolverOutput
 
 __all__ = ["RidgeDeformSolver"]
 
@@ -34,11 +35,11 @@ class RidgeDeformSolver(nn.Module):
         >>> cam = WeakPerspectiveCamera(torch.eye(3)[None], torch.zeros(1, 2), torch.ones(1))
         >>> c = torch.tensor([[0.5, -1.0]])
         >>> u = cam.project((T + torch.einsum("knd,bk->bnd", B, c)))
-        >>> RidgeDeformSolver(gamma=0.0)(u, T, B, cam).round(decimals=4)
+        >>> RidgeDeformSolver(gamma=0.0)(u, T, B, cam).coefficients.round(decimals=4)
         tensor([[ 0.5000, -1.0000]])
     """
 
-    def __init__(self, gamma: float | torch.Tensor = 1e-2, check_values: bool = True) -> None:
+    def __init__(self, *, gamma: float | torch.Tensor = 1e-2, check_values: bool = True) -> None:
         super().__init__()
         self.gamma = gamma
         self.check_values = check_values
@@ -50,18 +51,21 @@ class RidgeDeformSolver(nn.Module):
         basis: torch.Tensor,
         camera: WeakPerspectiveCamera,
         visibility: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+    ) -> SolverOutput:
         """Solve.
 
         Args:
-            points2d: (B, N, 2) image points, NDC.
+            points2d: (B, N, 2) image points, NDC. Its dtype is the solve's: the other
+                inputs (and the camera) of another floating dtype are cast to it.
             template: (N, 3) or (B, N, 3) template vertices.
             basis: (K, N, 3) or (B, K, N, 3) deformation basis.
             camera: the B weak-perspective cameras.
-            visibility: (B, N) weights in [0, 1], or None for all ones.
+            visibility: (B, N) weights in [0, 1] (bool: 0 or 1), or None for all ones.
 
         Returns:
-            (B, K) coefficients.
+            The :class:`~ttp.solvers.SolverOutput`: the given camera, the (B, K)
+            ``coefficients``, ``iterations`` 0, and ``converged`` where the coefficients are
+            finite.
         """
         if not isinstance(camera, WeakPerspectiveCamera):
             raise TypeError(
@@ -77,9 +81,26 @@ class RidgeDeformSolver(nn.Module):
                 f"camera: expected {points2d.shape[0]} cameras like points2d, "
                 f"got {camera.batch_size}"
             )
-        if camera.rotation.dtype != points2d.dtype or camera.rotation.device != points2d.device:
+        if camera.rotation.device != points2d.device:
             raise TypeError(
-                f"camera: expected dtype {points2d.dtype} on {points2d.device} like points2d, "
-                f"got {camera.rotation.dtype} on {camera.rotation.device}"
+                f"camera: expected device {points2d.device} like points2d, "
+                f"got {camera.rotation.device}"
             )
-        return ridge_coefficients(data, camera.rotation, camera.translation, camera.scale)
+        if camera.rotation.dtype != points2d.dtype:  # cast like the other inputs
+            camera = WeakPerspectiveCamera(
+                *(x.to(points2d.dtype) for x in (camera.rotation, camera.translation, camera.scale))
+            )
+        c = ridge_coefficients(data, camera.rotation, camera.translation, camera.scale)
+        vertices = data.deform(c)
+        projected = camera.project(vertices)
+        return SolverOutput(
+            camera.rotation,
+            camera.translation,
+            camera.scale,
+            c,
+            vertices,
+            projected,
+            data.objective(projected, c),
+            torch.isfinite(c).all(-1),
+            torch.zeros(c.shape[0], dtype=torch.int64, device=c.device),
+        )
