@@ -57,7 +57,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ttp.data import SyntheticCategory, bird_template, load_template
-from ttp.geometry import WeakPerspectiveCamera, so3_exp, vertex_normals
+from ttp.geometry import WeakPerspectiveCamera, save_mesh, so3_exp, vertex_normals
 from ttp.models import (
     METRICS,
     TTP,
@@ -461,12 +461,6 @@ def rotation_figure(errors: dict[str, torch.Tensor], path: Path) -> None:
     save_figure(fig, path)
 
 
-def write_obj(path: Path, verts: torch.Tensor, faces: torch.Tensor) -> None:
-    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in verts.tolist()]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces.tolist()]
-    atomic_write_text("\n".join(lines) + "\n", path)
-
-
 def _cell(metrics: dict, key: str) -> str:
     value = metrics.get(key)
     return "-" if value is None else f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}"
@@ -591,8 +585,8 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             out = model(test.batch(list(range(4)))["image"])
         for i in range(4):
-            write_obj(meshes / f"{name}_test{i}.obj", out.vertices[i], template.faces)
-        write_obj(meshes / "template.obj", template.verts, template.faces)
+            save_mesh(meshes / f"{name}_test{i}.obj", out.vertices[i], template.faces)
+        save_mesh(meshes / "template.obj", template.verts, template.faces)
         if not args.no_figures:
             qualitative_figure(model, template, test, args.out / "qualitative.png")
             basis_figure(model, template, args.out / "basis.png")

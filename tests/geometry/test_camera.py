@@ -407,8 +407,6 @@ def test_shape_error_is_a_value_error():
         ((1, 2, 3, 3), (2, 2), (2,), r"rotation: expected shape \(B, 3, 3\), got \(1, 2, 3, 3\)"),
         ((2, 3, 3), (2, 3), (2,), r"translation: expected shape \(B, 2\) with B=2, got \(2, 3\)"),
         ((2, 3, 3), (2,), (2,), r"translation: expected shape \(B, 2\) with B=2, got \(2,\)"),
-        ((2, 3, 3), (2, 2), (2, 1), r"scale: expected shape \(B,\) with B=2, got \(2, 1\)"),
-        ((2, 3, 3), (2, 2), (), r"scale: expected shape \(B,\) with B=2, got \(\)"),
     ],
 )
 def test_constructor_shape_errors(rotation, translation, scale, pattern):
@@ -449,7 +447,6 @@ def test_constructor_mixed_device(field):
         ("rotation", np.eye(3)[None], "ndarray"),
         ("rotation", [[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]], "list"),
         ("translation", [[0.0, 0.0], [0.0, 0.0]], "list"),
-        ("scale", 1.0, "float"),
         ("scale", None, "NoneType"),
     ],
 )
@@ -482,7 +479,6 @@ def test_constructor_non_floating(field, bad_dtype):
         ((3, 4, 3), r"points: expected shape \(B, \*, 3\) with B=2, got \(3, 4, 3\)"),
         ((1, 4, 3), r"points: expected shape \(B, \*, 3\) with B=2, got \(1, 4, 3\)"),
         ((2, 4, 2), r"points: expected shape \(B, \*, 3\) with B=2, got \(2, 4, 2\)"),
-        ((4, 3), r"points: expected shape \(B, \*, 3\) with B=2, got \(4, 3\)"),
         ((1, 2, 4, 3), r"points: expected shape \(B, \*, 3\) with B=2, got \(1, 2, 4, 3\)"),
     ],
 )
@@ -555,3 +551,91 @@ def test_to_device(device, generator):
     meta = cam.to(device="meta")
     assert meta.rotation.device.type == "meta" and meta.scale.device.type == "meta"
     assert meta.rotation.dtype == torch.float64
+
+
+# ---------------------------------------------------------------------------------------------
+# the forms users have: numbers and (B, 1) scales, one point set for every camera, indexing,
+# and cameras built from a viewing direction
+
+
+@pytest.mark.parametrize(
+    "scale",
+    [2.0, 2, np.float32(2.0), np.float64(2.0), torch.tensor(2.0), torch.full((3, 1), 2.0)],
+    ids=["float", "int", "np.float32", "np.float64", "0-d", "(B,1)"],
+)
+def test_scale_forms_are_stored_as_b(scale):
+    R, t, _ = _good(3)
+    cam = WeakPerspectiveCamera(R, t, scale)
+    assert cam.scale.shape == (3,) and cam.scale.dtype == R.dtype
+    torch.testing.assert_close(cam.scale, torch.full((3,), 2.0))
+
+
+def test_scale_bool_is_rejected():
+    R, t, _ = _good(2)
+    with pytest.raises(TypeError, match=r"scale: expected a torch\.Tensor, got bool"):
+        WeakPerspectiveCamera(R, t, True)
+
+
+@pytest.mark.parametrize("method", ["project", "depth", "transform_points"])
+def test_one_point_set_is_seen_by_every_camera(method, generator):
+    cam = make_camera(3, generator=generator)
+    points = torch.randn(7, 3, generator=generator, dtype=cam.rotation.dtype)
+    shared = getattr(cam, method)(points)
+    expanded = getattr(cam, method)(points.expand(3, 7, 3))
+    torch.testing.assert_close(shared, expanded)
+
+
+def test_len_and_indexing(generator):
+    cam = make_camera(4, generator=generator)
+    assert len(cam) == 4
+    for index in (1, -1, slice(1, 3), [0, 2], torch.tensor([True, False, True, True])):
+        sub = cam[index]
+        rows = torch.arange(4)[
+            index if not isinstance(index, int) else slice(index % 4, index % 4 + 1)
+        ]
+        torch.testing.assert_close(sub.rotation, cam.rotation[rows], rtol=0, atol=0)
+        torch.testing.assert_close(sub.translation, cam.translation[rows], rtol=0, atol=0)
+        torch.testing.assert_close(sub.scale, cam.scale[rows], rtol=0, atol=0)
+    with pytest.raises(IndexError, match=r"index: 4 out of range for 4 cameras"):
+        cam[4]
+
+
+def test_look_at_against_the_definition(generator):
+    """The viewing axis is -eye, image up (-y) the part of up orthogonal to it, x = y cross z:
+    checked on random directions against the rows written out in numpy."""
+    eye = torch.randn(16, 3, generator=generator, dtype=torch.float64)
+    up = torch.randn(3, generator=generator, dtype=torch.float64)
+    cam = WeakPerspectiveCamera.look_at(eye, up, scale=0.5)
+    e, u = eye.numpy(), up.numpy()
+    z = -e / np.linalg.norm(e, axis=1, keepdims=True)
+    y = -(u - (z @ u)[:, None] * z)
+    y /= np.linalg.norm(y, axis=1, keepdims=True)
+    x = np.cross(y, z)
+    np.testing.assert_allclose(cam.rotation.numpy(), np.stack((x, y, z), axis=1), atol=1e-12)
+    np.testing.assert_allclose(torch.linalg.det(cam.rotation).numpy(), 1.0, atol=1e-12)
+    # the up vector projects to image up, the viewing direction to the image centre
+    assert (cam.project(up[None])[..., 1] < 0).all()
+    centre = cam.project(eye[:, None])
+    torch.testing.assert_close(centre, torch.zeros_like(centre), atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("eye", [[0.0, 0.0, 0.0], [0.0, 0.0, 2.0], [0.0, 0.0, -1.0]])
+def test_look_at_degenerate_directions(eye):
+    with pytest.raises(ValueError, match=r"eye: expected non-zero directions not parallel to up"):
+        WeakPerspectiveCamera.look_at(torch.tensor(eye))
+
+
+def test_from_view_azimuth_and_elevation():
+    """Azimuth 0 sees the object's -y side with +x to the right; azimuth 90 puts the camera
+    on +x, so +y is to the right; elevation 90 - epsilon looks down on +z."""
+    cam = WeakPerspectiveCamera.from_view(
+        torch.tensor([0.0, 90.0, 0.0], dtype=torch.float64),
+        torch.tensor([0.0, 0.0, 89.0], dtype=torch.float64),
+    )
+    axes = torch.eye(3, dtype=torch.float64)
+    u = cam.project(axes)  # (3 cameras, 3 axes, 2)
+    torch.testing.assert_close(u[0], torch.tensor([[1.0, 0], [0, 0], [0, -1]], dtype=torch.float64))
+    torch.testing.assert_close(u[1], torch.tensor([[0.0, 0], [1, 0], [0, -1]], dtype=torch.float64))
+    depth = cam.depth(axes)
+    assert depth[2, 2] < -0.99  # +z points at the camera from above: nearest
+    assert WeakPerspectiveCamera.from_view(30.0).rotation.dtype == torch.get_default_dtype()

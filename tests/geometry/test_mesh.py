@@ -35,6 +35,7 @@ from ttp.geometry import (
     loop_subdivide,
     mesh_edges,
     normalize_verts,
+    save_mesh,
     vertex_adjacency,
     vertex_normals,
 )
@@ -49,6 +50,11 @@ CUB_PART_NAMES = [
 
 # ---------------------------------------------------------------------------------------------
 # inputs
+
+
+def _icosphere_mesh() -> tuple[torch.Tensor, torch.Tensor]:
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    return torch.as_tensor(sphere.vertices), torch.as_tensor(sphere.faces, dtype=torch.int64)
 
 
 @pytest.fixture(scope="module")
@@ -158,6 +164,31 @@ def test_load_mesh_small_obj(tmp_path):
         verts, torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=torch.float64)
     )
     torch.testing.assert_close(faces, torch.tensor([[0, 1, 2], [3, 2, 1]]))  # 0-based
+
+
+@pytest.mark.parametrize("suffix", ["obj", "ply", "off"])
+def test_save_mesh_round_trip(tmp_path, suffix):
+    """What save_mesh writes, load_mesh reads back: the same vertices in the same order (to
+    the format's precision) and the same faces; the write leaves no temporary file."""
+    verts, faces = _icosphere_mesh()
+    verts = verts + 0.01 * torch.arange(len(verts), dtype=verts.dtype)[:, None]  # no symmetry
+    path = tmp_path / f"mesh.{suffix}"
+    save_mesh(path, verts, faces)
+    loaded, loaded_faces = load_mesh(path, dtype=torch.float64)
+    torch.testing.assert_close(loaded, verts.double(), atol=1e-6, rtol=0)
+    assert torch.equal(loaded_faces, faces)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
+def test_save_mesh_errors(tmp_path):
+    verts, faces = _icosphere_mesh()
+    with pytest.raises(ValueError, match=r"faces: indices must be below"):
+        save_mesh(tmp_path / "m.obj", verts, faces + len(verts))
+    with pytest.raises(ShapeError, match=r"verts"):
+        save_mesh(tmp_path / "m.obj", verts[None], faces)
+    with pytest.raises(ValueError, match=r"path: trimesh cannot write 'xyz' files"):
+        save_mesh(tmp_path / "m.xyz", verts, faces)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_load_mesh_keeps_unreferenced_vertices(tmp_path):

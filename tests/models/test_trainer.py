@@ -16,9 +16,10 @@ import pytest
 import torch
 from model_builders import keypoint_matrix, tiny_dataset, tiny_model
 
+from ttp._io import atomic_save
 from ttp.losses import warp_affine_ndc
 from ttp.metrics import aligned_vertex_error, rotation_error
-from ttp.models._runtime import atomic_save, rng_state, seed_everything, set_rng_state
+from ttp.models._runtime import rng_state, seed_everything, set_rng_state
 from ttp.models.evaluation import METRICS, evaluate, per_image_metrics, summarize
 from ttp.models.objective import (
     EquivarianceWarps,

@@ -357,7 +357,7 @@ def test_non_finite_vertices_finite_gradients() -> None:
 def test_errors() -> None:
     verts = torch.rand(1, 4, 3)
     faces = torch.tensor([[0, 1, 2]])
-    with pytest.raises(ShapeError, match="verts"):
+    with pytest.raises(ShapeError, match=r"verts: .*add the batch dimension of one mesh"):
         rasterize(verts[0], faces, 8)
     with pytest.raises(ShapeError, match="verts"):
         rasterize(verts[..., :2], faces, 8)

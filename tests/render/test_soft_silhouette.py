@@ -224,7 +224,7 @@ def test_errors() -> None:
     verts = torch.rand(1, 4, 3)
     faces = torch.tensor([[0, 1, 2]])
     with pytest.raises(ShapeError, match="verts"):
-        soft_silhouette(verts[0], faces, 8)
+        soft_silhouette(verts[0, :, :2], faces, 8)
     with pytest.raises(TypeError, match="faces"):
         soft_silhouette(verts, faces.float(), 8)
     with pytest.raises(ValueError, match="faces"):
@@ -239,6 +239,19 @@ def test_errors() -> None:
     for bad in (0.0, 0.5, 1.0, -0.1):
         with pytest.raises(ValueError, match="min_probability"):
             soft_silhouette(verts, faces, 8, min_probability=bad)
+
+
+def test_one_mesh_without_batch_dimension_and_numpy_sizes() -> None:
+    """(N, 3) vertices give an (H, W) silhouette, the batched one's only image; numpy
+    integers are sizes like Python ints."""
+    verts, faces = sphere()
+    verts = 0.7 * verts[None]
+    batched = soft_silhouette(verts, faces, 16)
+    one = soft_silhouette(verts[0], faces, np.int64(16))
+    assert one.shape == (16, 16)
+    torch.testing.assert_close(one, batched[0], rtol=0, atol=0)
+    pair = soft_silhouette(verts, faces, (np.int32(16), np.int64(16)))
+    torch.testing.assert_close(pair, batched, rtol=0, atol=0)
 
 
 def test_sigma_wrong_type() -> None:

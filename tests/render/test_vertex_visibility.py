@@ -164,7 +164,10 @@ def test_empty_mesh() -> None:
 def test_errors() -> None:
     verts, faces = square_and_points([])
     with pytest.raises(ShapeError, match="verts"):
-        vertex_visibility(verts[0], faces, 8)
+        vertex_visibility(verts[0, :, :2], faces, 8)
+    torch.testing.assert_close(
+        vertex_visibility(verts[0], faces, 8), vertex_visibility(verts, faces, 8)[0]
+    )
     with pytest.raises(TypeError, match="faces"):
         vertex_visibility(verts, faces.float(), 8)
     with pytest.raises(ValueError, match="faces"):

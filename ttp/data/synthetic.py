@@ -35,6 +35,7 @@ from pathlib import Path
 
 import torch
 
+from ttp._io import atomic_save
 from ttp.geometry import WeakPerspectiveCamera, check_choice, is_closed, so3_exp, vertex_normals
 from ttp.render import interpolate, project_mesh, rasterize, vertex_visibility
 
@@ -483,9 +484,7 @@ class SyntheticCategory(torch.utils.data.Dataset):
                 bar.update(len(chunk["index"]))
         samples = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
         path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(".partial")
-        torch.save({"settings": repr(self._settings()), "samples": samples}, partial)
-        os.replace(partial, path)
+        atomic_save({"settings": repr(self._settings()), "samples": samples}, path)
         return samples
 
 

@@ -31,6 +31,7 @@ from .mesh import (
     loop_subdivide,
     mesh_edges,
     normalize_verts,
+    save_mesh,
     vertex_adjacency,
     vertex_normals,
 )
@@ -75,6 +76,7 @@ __all__ = [
     "quaternion_to_matrix",
     "random_rotation",
     "rotation_6d_to_matrix",
+    "save_mesh",
     "so3_exp",
     "so3_hat",
     "so3_left_jacobian",

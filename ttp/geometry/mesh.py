@@ -11,6 +11,7 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -77,6 +78,50 @@ def load_mesh(
     verts = torch.as_tensor(mesh.vertices, dtype=dtype, device=device)
     faces = torch.as_tensor(mesh.faces, dtype=torch.int64, device=device)
     return verts.contiguous(), faces.contiguous()
+
+
+def save_mesh(path: str | os.PathLike, verts: torch.Tensor, faces: torch.Tensor) -> None:
+    """Write a triangle mesh with trimesh, atomically, in the format of the file's suffix
+    (``.obj``, ``.ply``, ``.off``, ``.stl``, ...), keeping the vertex order.
+
+    What :func:`load_mesh` reads back is the same mesh: the same vertices in the same order
+    (to the file format's precision; OBJ keeps about 8 significant digits) and the same
+    faces.
+
+    Args:
+        path: the file to write; its directory must exist.
+        verts: (N, 3) vertices.
+        faces: (F, 3) integer faces into ``verts``.
+
+    Raises:
+        ShapeError, TypeError, ValueError: the mesh does not pass :func:`check_faces`.
+        ValueError: a suffix trimesh cannot write.
+
+    Example:
+        >>> import tempfile, os
+        >>> verts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+        >>> path = os.path.join(tempfile.mkdtemp(), "triangle.ply")
+        >>> save_mesh(path, verts, torch.tensor([[0, 1, 2]]))
+        >>> [t.tolist() for t in load_mesh(path)][1]
+        [[0, 1, 2]]
+    """
+    import trimesh
+
+    from ttp._io import atomic_write
+
+    check_tensor(verts, "verts", ("N", 3))
+    check_faces(faces, verts.shape[0])
+    suffix = Path(path).suffix.lower().lstrip(".")
+    mesh = trimesh.Trimesh(
+        verts.detach().cpu().double().numpy(), faces.cpu().numpy(), process=False
+    )
+    try:
+        data = mesh.export(file_type=suffix)
+    except (ValueError, KeyError, NotImplementedError) as error:
+        raise ValueError(
+            f"path: trimesh cannot write {suffix!r} files, got {os.fspath(path)!r}"
+        ) from error
+    atomic_write(path, lambda f: f.write(data), binary=isinstance(data, bytes))
 
 
 def normalize_verts(verts: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,8 @@ Example:
     torch.Size([4, 2])
 """
 
-from ._runtime import atomic_save, atomic_write_text
+from ttp._io import atomic_save, atomic_write_text
+
 from .cmr import CMRBaseline
 from .encoder import ResNet18Encoder
 from .evaluation import METRICS, evaluate, per_image_metrics, summarize

@@ -4,15 +4,12 @@ from __future__ import annotations
 
 import os
 import random
-from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
 __all__ = [
-    "atomic_save",
-    "atomic_write_text",
     "distributed_info",
     "init_distributed",
     "rng_state",
@@ -70,40 +67,6 @@ def set_rng_state(state: dict[str, object]) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def atomic_save(obj: object, path: str | os.PathLike) -> None:
-    """``torch.save`` to a temporary file beside ``path``, synced, then ``os.replace``.
-
-    A reader (or a resumed run) sees either the previous file or the new one, never half of
-    one, even when the process is killed while writing.
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def atomic_write_text(text: str, path: str | os.PathLike) -> None:
-    """Write a text file through a temporary file and ``os.replace`` (see :func:`atomic_save`)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def distributed_info() -> tuple[int, int]:

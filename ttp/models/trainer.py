@@ -45,11 +45,10 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DistributedSampler
 
+from ttp._io import atomic_save, atomic_write_text
 from ttp.geometry.validation import check_choice
 
 from ._runtime import (
-    atomic_save,
-    atomic_write_text,
     distributed_info,
     init_distributed,
     rng_state,

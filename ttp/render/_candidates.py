@@ -10,23 +10,25 @@ the limit of tile binning with one-pixel tiles, and needs no tile size to tune.
 
 from __future__ import annotations
 
+import numbers
 from typing import NamedTuple
 
 import torch
 
-from ttp.geometry.validation import check_faces, check_tensor
+from ttp.geometry.validation import ShapeError, check_faces, check_tensor
 
 
 def image_hw(image_size: object) -> tuple[int, int]:
-    """``image_size`` as ``(H, W)``: an int for square images or a pair of positive ints."""
+    """``image_size`` as ``(H, W)``: an int for square images or a pair of positive ints
+    (Python or numpy integers)."""
     if isinstance(image_size, bool):
         raise TypeError(f"image_size: expected an int or (H, W), got {image_size!r}")
-    if isinstance(image_size, int):
-        hw = (image_size, image_size)
+    if isinstance(image_size, numbers.Integral):  # Python and numpy integers
+        hw = (int(image_size), int(image_size))
     elif (
-        isinstance(image_size, (tuple, list))
+        isinstance(image_size, (tuple, list, torch.Size))
         and len(image_size) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) for v in image_size)
+        and all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in image_size)
     ):
         hw = (int(image_size[0]), int(image_size[1]))
     else:
@@ -38,6 +40,11 @@ def image_hw(image_size: object) -> tuple[int, int]:
 
 def check_mesh_batch(verts: object, faces: object) -> None:
     """``verts (B, N, 3)`` floating, ``faces (F, 3)`` integer indices into ``N``, same device."""
+    if isinstance(verts, torch.Tensor) and verts.ndim == 2:
+        raise ShapeError(
+            f"verts: expected shape (B, N, 3), got {tuple(verts.shape)}: "
+            "add the batch dimension of one mesh with verts[None]"
+        )
     check_tensor(verts, "verts", ("B", "N", 3))
     check_faces(faces, verts.shape[1])
     if faces.device != verts.device:

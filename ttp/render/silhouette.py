@@ -49,7 +49,8 @@ def soft_silhouette(
     that radius, which is PyTorch3D's value with ``faces_per_pixel`` large enough.
 
     Args:
-        verts: (B, N, 3) vertices in NDC (x right, y down, z depth; depth is not used).
+        verts: (B, N, 3) vertices in NDC (x right, y down, z depth; depth is not used), or
+            (N, 3) for one mesh (the silhouette then has no batch dimension).
         faces: (F, 3) int64 vertex indices.
         image_size: ``S`` or ``(H, W)``.
         sigma: sharpness, in squared NDC units; smaller is sharper (at 128 px one pixel is
@@ -76,6 +77,15 @@ def soft_silhouette(
         >>> round(silhouette[0, 2, 2].item(), 3), round(silhouette[0, 7, 7].item(), 3)
         (1.0, 0.0)
     """
+    if isinstance(verts, torch.Tensor) and verts.ndim == 2:
+        return soft_silhouette(
+            verts[None],
+            faces,
+            image_size,
+            sigma,
+            min_probability=min_probability,
+            cull_backfaces=cull_backfaces,
+        )[0]
     check_mesh_batch(verts, faces)
     height, width = image_hw(image_size)
     if isinstance(sigma, bool) or not isinstance(sigma, (int, float)):

@@ -40,7 +40,8 @@ def vertex_visibility(
     tested, so ``image_size`` sets the bins (and the image bounds), not the accuracy.
 
     Args:
-        verts: (B, N, 3) vertices in NDC (x right, y down, z depth, nearer is smaller).
+        verts: (B, N, 3) vertices in NDC (x right, y down, z depth, nearer is smaller), or
+            (N, 3) for one mesh (the result then has no batch dimension).
         faces: (F, 3) int64 faces.
         image_size: ``S`` or ``(H, W)``: the image whose bounds count as visible.
         depth_tolerance: :math:`\tau`, in NDC depth units; ``None`` for a thousandth of a
@@ -51,7 +52,7 @@ def vertex_visibility(
             answer).
 
     Returns:
-        (B, N) bool.
+        (B, N) bool ((N,) for one mesh).
 
     Note:
         Not differentiable (a boolean); it is the target of the visibility loss. Faces of zero
@@ -65,6 +66,10 @@ def vertex_visibility(
         >>> vertex_visibility(verts, faces, image_size=32)
         tensor([[ True,  True,  True, False]])
     """
+    if isinstance(verts, torch.Tensor) and verts.ndim == 2:
+        return vertex_visibility(
+            verts[None], faces, image_size, depth_tolerance=depth_tolerance, closed=closed
+        )[0]
     check_mesh_batch(verts, faces)
     height, width = image_hw(image_size)
     if depth_tolerance is None:

@@ -1,0 +1,45 @@
+"""Atomic file writes, the one home of the rule that nothing is left half written: every
+file ``ttp`` writes goes to a temporary file beside its target, is synced, then renamed over
+it, so a reader (or a resumed run) sees the previous file or the new one, never part of one,
+even when the process is killed while writing."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+import torch
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], *, binary: bool) -> None:
+    """Call ``write(file)`` on a temporary file beside ``path``, sync it, ``os.replace`` it.
+
+    Args:
+        path: the target; its directory must exist.
+        write: writes the content to the open file.
+        binary: open the temporary file in binary (``"wb"``) or text (``"w"``) mode.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb" if binary else "w") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def atomic_save(obj: object, path: str | os.PathLike) -> None:
+    """``torch.save`` to ``path`` atomically: to a temporary file beside it, synced, then
+    renamed over it. A reader sees the previous file or the new one, never part of one."""
+    atomic_write(path, lambda f: torch.save(obj, f), binary=True)
+
+
+def atomic_write_text(text: str, path: str | os.PathLike) -> None:
+    """Write a text file atomically, like :func:`atomic_save`."""
+    atomic_write(path, lambda f: f.write(text), binary=False)
