@@ -11,8 +11,9 @@ and run the examples of the narrative pages with the doctest builder::
 
 from __future__ import annotations
 
+import importlib
+import inspect
 import re
-import shutil
 import sys
 from pathlib import Path
 
@@ -41,7 +42,7 @@ extensions = [
     "sphinx.ext.viewcode",
 ]
 
-templates_path = ["_templates"]
+templates_path: list[str] = []
 exclude_patterns = ["_build", "_inventories", "Thumbs.db", ".DS_Store"]
 root_doc = "index"
 default_role = "code"  # single backticks are literal code, never a dangling reference
@@ -51,13 +52,10 @@ nitpicky = True
 nitpick_ignore: list[tuple[str, str]] = []
 
 # -- autodoc / autosummary ---------------------------------------------------------------------
-# api/index.rst generates one stub page per subpackage and per public name into api/generated/
-# (gitignored). They are written afresh on every build: a stub left over from a name that has
-# since been renamed or removed would otherwise fail the -W build.
-shutil.rmtree(DOCS / "api" / "generated", ignore_errors=True)
-autosummary_generate = True
-autosummary_ignore_module_all = False  # a subpackage page lists exactly its __all__
-autosummary_imported_members = False
+# One committed page per subpackage under api/; each holds a ``.. api-members:: ttp.X`` line that
+# _expand_api_members (below) replaces, as the page is read, with a summary table and the full
+# entry of every name in the subpackage's __all__. The build writes nothing into the source tree.
+autosummary_generate = False
 autodoc_default_options = {"member-order": "bysource"}
 # Type hints go into the parameter descriptions, where every name they use resolves through the
 # local intersphinx inventories; "documented" keeps undocumented parameters out.
@@ -158,7 +156,47 @@ def _escape_shape_stars(app, what, name, obj, options, lines):
         lines[i] = "``".join(parts)
 
 
+_API_MEMBERS = re.compile(r"^\.\. api-members:: (?P<module>[\w.]+)[ \t]*$", re.MULTILINE)
+
+
+def _api_members(module_name: str) -> str:
+    """reST for every name in ``module_name.__all__``: a table per kind, then each entry."""
+    module = importlib.import_module(module_name)
+    kinds: dict[str, list[str]] = {"Functions": [], "Classes": [], "Exceptions": [], "Data": []}
+    for name in module.__all__:
+        obj = getattr(module, name)
+        if inspect.isclass(obj) and issubclass(obj, BaseException):
+            kinds["Exceptions"].append(name)
+        elif inspect.isclass(obj):
+            kinds["Classes"].append(name)
+        elif callable(obj):
+            kinds["Functions"].append(name)
+        else:
+            kinds["Data"].append(name)
+    directive = {
+        "Functions": ".. autofunction:: {}",
+        "Classes": ".. autoclass:: {}\n   :members:\n   :show-inheritance:",
+        "Exceptions": ".. autoexception:: {}\n   :show-inheritance:",
+        "Data": ".. autodata:: {}\n   :no-value:",
+    }
+    lines = [f".. currentmodule:: {module_name}", ""]
+    for kind, names in kinds.items():
+        if names:
+            lines += [f".. rubric:: {kind}", "", ".. autosummary::", "   :nosignatures:", ""]
+            lines += [f"   {name}" for name in names] + [""]
+    for kind, names in kinds.items():
+        for name in names:
+            lines += [directive[kind].format(name), ""]
+    return "\n".join(lines)
+
+
+def _expand_api_members(app, docname, source):
+    """Replace each ``.. api-members:: ttp.X`` line of a page with :func:`_api_members`."""
+    source[0] = _API_MEMBERS.sub(lambda m: _api_members(m.group("module")), source[0])
+
+
 def setup(app):
+    app.connect("source-read", _expand_api_members)
     app.connect("autodoc-skip-member", _skip_namedtuple_fields)
     app.connect("autodoc-skip-member", _skip_torch_inherited)
     app.connect("autodoc-process-docstring", _escape_shape_stars)

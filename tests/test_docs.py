@@ -1,19 +1,18 @@
 """The documentation builds with warnings as errors, and the API pages list the public names.
 
-Both builds write into pytest's temporary directory (the autosummary stubs still go to
-``docs/api/generated/``, which is gitignored).
+Both builds write into pytest's temporary directory and nothing into the source tree.
 """
 
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-import ttp.geometry
-import ttp.solvers
+import ttp
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -51,31 +50,33 @@ def test_narrative_examples_run(tmp_path: Path) -> None:
     _check(_sphinx("doctest", tmp_path / "doctest", tmp_path / "doctrees"))
 
 
-def test_geometry_page_lists_every_public_name(html: Path) -> None:
-    page = (html / "api" / "generated" / "ttp.geometry.html").read_text(encoding="utf-8")
-    missing = [
-        name for name in ttp.geometry.__all__ if f'href="ttp.geometry.{name}.html' not in page
-    ]
-    assert not missing, f"not on the ttp.geometry API page: {missing}"
-    for name in ttp.geometry.__all__:
-        assert (html / "api" / "generated" / f"ttp.geometry.{name}.html").is_file(), name
-
-
-def test_solvers_page_lists_every_public_name(html: Path) -> None:
-    page = (html / "api" / "generated" / "ttp.solvers.html").read_text(encoding="utf-8")
-    missing = [name for name in ttp.solvers.__all__ if f'href="ttp.solvers.{name}.html' not in page]
-    assert not missing, f"not on the ttp.solvers API page: {missing}"
+@pytest.mark.parametrize("package", ttp.SUBPACKAGES)
+def test_every_subpackage_page_lists_every_public_name(html: Path, package: str) -> None:
+    """Each name of ``__all__`` has its entry (an anchor) and a row in the page's tables."""
+    module = importlib.import_module(f"ttp.{package}")
+    page = (html / "api" / f"{package}.html").read_text(encoding="utf-8")
+    missing = [name for name in module.__all__ if f'id="ttp.{package}.{name}"' not in page]
+    assert not missing, f"no entry on the ttp.{package} API page: {missing}"
+    unlisted = [name for name in module.__all__ if f'href="#ttp.{package}.{name}"' not in page]
+    assert not unlisted, f"not in the ttp.{package} summary tables: {unlisted}"
 
 
 @pytest.mark.parametrize("name", ["PoseSolver", "PoseDeformSolver", "RidgeDeformSolver"])
 def test_module_pages_show_own_members_only(html: Path, name: str) -> None:
     """An nn.Module subclass documents ``forward``, none of what it inherits from torch."""
-    page = (html / "api" / "generated" / f"ttp.solvers.{name}.html").read_text(encoding="utf-8")
+    page = (html / "api" / "solvers.html").read_text(encoding="utf-8")
     assert f'id="ttp.solvers.{name}.forward"' in page
     for inherited in ("to", "train", "register_forward_hook", "state_dict", "zero_grad"):
         assert f'id="ttp.solvers.{name}.{inherited}"' not in page, inherited
 
 
-@pytest.mark.parametrize("package", ttp.SUBPACKAGES)
-def test_every_subpackage_has_a_page(html: Path, package: str) -> None:
-    assert (html / "api" / "generated" / f"ttp.{package}.html").is_file()
+def test_build_writes_nothing_into_the_source_tree(html: Path) -> None:
+    untracked = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=all", "--ignored", "docs"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    ).stdout
+    written = [line for line in untracked.splitlines() if "docs/_build" not in line]
+    written = [line for line in written if "__pycache__" not in line and line.startswith("!!")]
+    assert not written, f"the docs build wrote into the source tree: {written}"
