@@ -73,7 +73,7 @@ from ttp.models import (
     seed_everything,
     summarize,
 )
-from ttp.render import interpolate, project_mesh, rasterize
+from ttp.render import interpolate, rasterize
 from ttp.solvers import PoseDeformSolver
 
 METHODS = ("ttp_kp", "ttp_nokp", "ttp_rigid_kp", "ttp_rigid_nokp", "cmr_kp", "cmr_nokp")
@@ -340,7 +340,7 @@ def run_all(runs: list[Run], args: argparse.Namespace) -> list[dict[str, object]
 
 def shaded(verts: torch.Tensor, faces: torch.Tensor, camera: WeakPerspectiveCamera, size: int):
     """(B, H, W) grey Lambertian render and (B, H, W) mask, for the figures."""
-    ndc = project_mesh(camera, verts)
+    ndc = camera.transform_points(verts)
     fragments = rasterize(ndc, faces, size)
     normals = vertex_normals(verts, faces) @ camera.rotation.transpose(1, 2)
     light = torch.tensor([0.3, -0.5, -0.8]) / math.sqrt(0.98)

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from ttp.data import PoseDistribution, SyntheticCategory, bird_template, camera_from_batch
 from ttp.data.synthetic import SPLITS
 from ttp.geometry import so3_exp
-from ttp.render import project_mesh, rasterize, vertex_visibility
+from ttp.render import rasterize, vertex_visibility
 
 SIZE = 32
 KEYS = {
@@ -149,7 +149,7 @@ def test_ground_truth_geometry(data, batch):
     assert torch.allclose(batch["keypoints"], t.keypoints_of(projected), atol=1e-6)
     bbox = torch.cat((projected.amin(1), projected.amax(1)), -1)
     assert torch.allclose(batch["bbox"], bbox, atol=1e-6)
-    ndc = project_mesh(camera, verts)
+    ndc = camera.transform_points(verts)
     fragments = rasterize(ndc, t.faces, SIZE)
     assert torch.equal(batch["mask"], fragments.foreground.float())
     assert torch.equal(batch["vertex_visibility"], vertex_visibility(ndc, t.faces, SIZE))

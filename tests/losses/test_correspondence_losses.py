@@ -74,8 +74,8 @@ def test_cycle_errors():
         cycle_loss(u, torch.zeros(2, 4, 2))
     with pytest.raises(ShapeError, match=r"visibility: expected shape \(B, N\)"):
         cycle_loss(u, u, torch.zeros(2, 5, 1))
-    with pytest.raises(TypeError, match=r"projected: expected dtype torch\.float32"):
-        cycle_loss(u, u.double())
+    with pytest.raises(TypeError, match=r"projected: expected a floating-point tensor"):
+        cycle_loss(u, u.long())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -119,7 +119,7 @@ def test_visibility_errors():
     with pytest.raises(ShapeError, match=r"target: expected shape \(B, N\) with B=2, N=3"):
         visibility_loss(torch.zeros(2, 3), torch.zeros(2, 4))
     with pytest.raises(TypeError, match="target: expected a floating-point tensor"):
-        visibility_loss(torch.zeros(2, 3), torch.zeros(2, 3, dtype=torch.bool))
+        visibility_loss(torch.zeros(2, 3), torch.zeros(2, 3, dtype=torch.int64))
 
 
 # ---------------------------------------------------------------------------------------------

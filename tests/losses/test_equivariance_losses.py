@@ -137,8 +137,8 @@ def test_warp_affine_ndc_errors():
         warp_affine_ndc(images, torch.eye(3)[None])
     with pytest.raises(ValueError, match="padding_mode: expected one of"):
         warp_affine_ndc(images, torch.eye(3).expand(2, 3, 3), padding_mode="fill")
-    with pytest.raises(TypeError, match=r"matrix: expected dtype torch\.float32"):
-        warp_affine_ndc(images, torch.eye(3).double().expand(2, 3, 3))
+    with pytest.raises(TypeError, match=r"matrix: expected a floating-point tensor"):
+        warp_affine_ndc(images, torch.eye(3).long().expand(2, 3, 3))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -312,5 +312,5 @@ def test_camera_flip_gradcheck_and_finite_at_zero(generator):
 def test_camera_flip_errors():
     with pytest.raises(ShapeError, match=r"rotation: expected shape \(B, 3, 3\) with B=2"):
         camera_flip_loss(torch.eye(3).expand(2, 3, 3), torch.eye(3)[None])
-    with pytest.raises(TypeError, match=r"rotation: expected dtype torch\.float32"):
-        camera_flip_loss(torch.eye(3)[None], torch.eye(3).double()[None])
+    with pytest.raises(TypeError, match=r"rotation: expected a floating-point tensor"):
+        camera_flip_loss(torch.eye(3)[None], torch.eye(3).long()[None])

@@ -55,8 +55,8 @@ def test_deformation_errors():
         deformation_loss(torch.zeros(2, 5, 3), torch.zeros(4, 3))
     with pytest.raises(ShapeError, match=r"template: expected shape \(B, N, 3\) with B=2, N=5"):
         deformation_loss(torch.zeros(2, 5, 3), torch.zeros(3, 5, 3))
-    with pytest.raises(TypeError, match=r"template: expected dtype torch\.float32"):
-        deformation_loss(torch.zeros(2, 5, 3), torch.zeros(5, 3, dtype=torch.float64))
+    with pytest.raises(TypeError, match=r"template: expected a floating-point tensor"):
+        deformation_loss(torch.zeros(2, 5, 3), torch.zeros(5, 3, dtype=torch.int64))
 
 
 # ---------------------------------------------------------------------------------------------

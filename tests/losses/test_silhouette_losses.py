@@ -138,7 +138,7 @@ def test_distance_field_errors():
     with pytest.raises(ShapeError, match=r"mask: expected shape \(B, H, W\)"):
         silhouette_distance_field(torch.zeros(1, 1, 4, 4))
     with pytest.raises(TypeError, match="mask: expected a floating-point tensor"):
-        silhouette_distance_field(torch.zeros(1, 4, 4, dtype=torch.bool))
+        silhouette_distance_field(torch.zeros(1, 4, 4, dtype=torch.int64))
     with pytest.raises(TypeError, match=r"mask: expected a torch\.Tensor"):
         silhouette_distance_field(np.zeros((1, 4, 4)))
 
@@ -336,7 +336,7 @@ def test_coverage_errors():
         with pytest.raises(ValueError, match="chunk_size: expected a positive int"):
             chamfer_coverage_loss(points, mask, chunk_size=bad)
     with pytest.raises(TypeError, match="mask: expected a floating-point tensor"):
-        chamfer_coverage_loss(points, mask.bool())
+        chamfer_coverage_loss(points, mask.long())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -140,14 +140,14 @@ def test_keypoint_pck_errors():
         keypoint_pck(points, target, [[True]], bbox)
     with pytest.raises(ShapeError, match=r"normalizer: expected shape \(B,\) with B=3"):
         keypoint_pck(points, target, visibility, bbox[:2])
-    with pytest.raises(TypeError, match=r"normalizer: expected dtype torch\.float64 like points"):
-        keypoint_pck(points, target, visibility, bbox.float())
+    with pytest.raises(TypeError, match=r"normalizer: expected a floating-point tensor"):
+        keypoint_pck(points, target, visibility, bbox.long())
     # a negative normaliser made every keypoint correct (PCK 1.0); zero and NaN divide
     for bad, message in ((-bbox, "positive"), (0 * bbox, "positive"), (bbox * torch.nan, "finite")):
         with pytest.raises(ValueError, match=f"normalizer: expected {message}"):
             keypoint_pck(points, target, visibility, bad)
-    with pytest.raises(TypeError, match=r"target: expected dtype torch\.float64 like points"):
-        keypoint_pck(points, target.float(), visibility, bbox)
+    with pytest.raises(TypeError, match=r"target: expected a floating-point tensor"):
+        keypoint_pck(points, target.long(), visibility, bbox)
     with pytest.raises(ValueError, match="thresholds: expected at least one threshold"):
         keypoint_pck(points, target, visibility, bbox, thresholds=())
     with pytest.raises(TypeError, match="thresholds: expected a sequence of floats, got float"):
@@ -203,5 +203,5 @@ def test_transfer_pck_errors():
         transfer_pck(points, target, visibility, "256")
     with pytest.raises(ShapeError, match=r"image_size: expected shape \(B,\) with B=3, got \(2,\)"):
         transfer_pck(points, target, visibility, torch.ones(2, dtype=F64))
-    with pytest.raises(TypeError, match=r"image_size: expected dtype torch\.float64 like points"):
-        transfer_pck(points, target, visibility, torch.ones(3))
+    with pytest.raises(TypeError, match=r"image_size: expected a floating-point tensor"):
+        transfer_pck(points, target, visibility, torch.ones(3, dtype=torch.int64))

@@ -127,10 +127,8 @@ def test_errors():
         mask_iou(torch.zeros(4, 4), x)
     with pytest.raises(ShapeError, match=r"mask: expected shape \(B, H, W\) with B=2, H=4, W=4"):
         mask_iou(x, torch.zeros(2, 4, 5))
-    with pytest.raises(TypeError, match=r"mask: expected dtype torch\.float32 like silhouette"):
-        mask_iou(x, x.double())
-    with pytest.raises(TypeError, match="mask: expected a floating-point tensor, got dtype"):
-        mask_iou(x, x.bool())
+    with pytest.raises(TypeError, match=r"mask: expected a floating-point tensor"):
+        mask_iou(x, x.long())
     with pytest.raises(ValueError, match="reduction: expected one of 'mean', 'none', got 'sum'"):
         mask_iou(x, x, reduction="sum")
 

@@ -15,7 +15,7 @@ from ttp.geometry import WeakPerspectiveCamera, normalize_verts, random_rotation
 from ttp.models.cmr import CMRBaseline
 from ttp.models.encoder import ResNet18Encoder
 from ttp.models.ttp_model import TTP
-from ttp.render import interpolate, project_mesh, rasterize
+from ttp.render import interpolate, rasterize
 
 #: the tiny mesh's keypoint vertices
 KEYPOINT_VERTICES = (0, 5, 11, 20, 33)
@@ -77,7 +77,7 @@ def tiny_dataset(size: int = 8, image_size: int = 16, seed: int = 0) -> TinyData
     scale = 0.4 + 0.1 * torch.rand(size, generator=g)
     camera = WeakPerspectiveCamera(rotation, translation, scale)
     shapes = verts + 0.05 * torch.randn(size, *verts.shape, generator=g)
-    ndc = project_mesh(camera, shapes)
+    ndc = camera.transform_points(shapes)
     fragments = rasterize(ndc, faces, image_size)
     mask = fragments.foreground.float()
     colours = (shapes - shapes.amin(1, keepdim=True)) / (

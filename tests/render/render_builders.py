@@ -7,7 +7,6 @@ import torch
 import trimesh
 
 from ttp.geometry import WeakPerspectiveCamera, load_mesh, normalize_verts, random_rotation
-from ttp.render import project_mesh
 
 
 def triangle_soup(
@@ -117,7 +116,7 @@ def projected(
 ) -> tuple[torch.Tensor, WeakPerspectiveCamera]:
     """``(B, N, 3)`` NDC vertices of ``verts (N, 3)`` under :func:`fitting_cameras`."""
     camera = fitting_cameras(verts, batch, generator=generator, fill=fill)
-    return project_mesh(camera, verts.expand(batch, -1, -1)), camera
+    return camera.transform_points(verts.expand(batch, -1, -1)), camera
 
 
 def mirror_permutation(verts: torch.Tensor) -> torch.Tensor:

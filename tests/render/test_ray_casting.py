@@ -4,7 +4,8 @@ Reference: ``trimesh.ray.ray_triangle.RayMeshIntersector`` (see ``render_referen
 one +z ray per pixel centre gives the true silhouette and nearest depth; one -z ray from just in
 front of each vertex, ignoring the faces around that vertex, gives its true visibility. Meshes:
 an icosphere, a torus (self-occluding), two interpenetrating spheres, and the bird template
-(shared data), normalised, under random rotations, projected with ``project_mesh``.
+(shared data), normalised, under random rotations, projected with
+``WeakPerspectiveCamera.transform_points``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
-"""Tests for ttp.render.project_mesh, render_texture, render_mirrored_texture, TexturedRender.
+"""Tests for WeakPerspectiveCamera.transform_points (the rasteriser's input), render_texture,
+render_mirrored_texture and TexturedRender.
 
 References:
 
-- ``project_mesh`` against ``WeakPerspectiveCamera.project`` / ``depth``.
+- ``transform_points`` against ``WeakPerspectiveCamera.project`` / ``depth``.
 - ``render_texture`` with texture coordinates an affine map ``A p + b`` of the vertices' own
   NDC positions interpolates to ``A p + b`` at each covered pixel centre ``p``, so the render
   equals ``grid_sample(image, A p + b)`` under the mask (``F.affine_grid`` builds the same
@@ -34,7 +35,6 @@ from render_builders import (
 from ttp.geometry import ShapeError, WeakPerspectiveCamera
 from ttp.render import (
     TexturedRender,
-    project_mesh,
     rasterize,
     render_mirrored_texture,
     render_texture,
@@ -43,13 +43,13 @@ from ttp.render import (
 FLIP = (-1.0, 1.0, 1.0)
 
 
-def test_project_mesh(dtype, tol, device, generator) -> None:
+def test_transform_points_is_projection_and_depth(dtype, tol, device, generator) -> None:
     verts = torch.randn(2, 7, 3, generator=generator, dtype=torch.float64)
     camera = fitting_cameras(verts[0], 2, generator=generator)
     camera = WeakPerspectiveCamera(
         camera.rotation, torch.randn(2, 2, generator=generator, dtype=torch.float64), camera.scale
     ).to(device, dtype)
-    out = project_mesh(camera, verts.to(device, dtype))
+    out = camera.transform_points(verts.to(device, dtype))
     assert out.shape == (2, 7, 3) and out.dtype == dtype and out.device == device
     v = verts.to(device, dtype)
     torch.testing.assert_close(out[..., :2], camera.project(v), **tol)
@@ -248,7 +248,7 @@ def test_mirrored_is_flipped_render_of_mirrored_mesh(cull, generator) -> None:
     out = render_mirrored_texture(camera, verts, faces, image, points2d, cull_backfaces=cull)
     mirrored_verts = verts * verts.new_tensor(FLIP)
     ref = render_texture(
-        project_mesh(camera, mirrored_verts), faces[:, [0, 2, 1]], image, points2d,
+        camera.transform_points(mirrored_verts), faces[:, [0, 2, 1]], image, points2d,
         cull_backfaces=cull,
     )  # fmt: skip
     assert 0 < out.mask.mean() < 1
@@ -264,7 +264,7 @@ def test_mirrored_symmetric_mesh(cull, generator) -> None:
     camera, x, faces, perm, image, points2d = mirror_setup(generator)
     out = render_mirrored_texture(camera, x, faces, image, points2d, cull_backfaces=cull)
     ref = render_texture(
-        project_mesh(camera, x), perm[faces][:, [0, 2, 1]], image, points2d[:, perm],
+        camera.transform_points(x), perm[faces][:, [0, 2, 1]], image, points2d[:, perm],
         cull_backfaces=cull,
     )  # fmt: skip
     assert 0.1 < out.mask.mean() < 0.9

@@ -37,7 +37,7 @@ import torch
 
 from ttp._io import atomic_save
 from ttp.geometry import WeakPerspectiveCamera, check_choice, is_closed, so3_exp, vertex_normals
-from ttp.render import interpolate, project_mesh, rasterize, vertex_visibility
+from ttp.render import interpolate, rasterize, vertex_visibility
 
 from . import _appearance as appearance
 from .template import CategoryTemplate, bird_template, load_template
@@ -391,7 +391,7 @@ class SyntheticCategory(torch.utils.data.Dataset):
         drawn = self._parameters(indices)
         verts, rotation = drawn["vertices"], drawn["rotation"]
         camera = WeakPerspectiveCamera(rotation, drawn["translation"], drawn["scale"])
-        ndc = project_mesh(camera, verts)
+        ndc = camera.transform_points(verts)
         fragments = rasterize(ndc, t.faces, size)
         # the image bounds are NDC [-1, 1] whatever the size, which only sets the bins of the
         # exact test; 64 to 128 bins is the fastest for this template

@@ -47,12 +47,20 @@ from .so3 import (
     so3_right_jacobian_inverse,
     so3_vee,
 )
-from .validation import ShapeError, check_choice, check_faces, check_tensor, check_values
+from .validation import (
+    ShapeError,
+    as_dtype_of,
+    check_choice,
+    check_faces,
+    check_tensor,
+    check_values,
+)
 
 __all__ = [
     "LoopSubdivision",
     "ShapeError",
     "WeakPerspectiveCamera",
+    "as_dtype_of",
     "axis_angle_to_matrix",
     "axis_angle_to_quaternion",
     "check_choice",

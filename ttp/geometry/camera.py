@@ -94,11 +94,7 @@ class WeakPerspectiveCamera:
         Returns:
             (B, N, 3): ``[..., :2]`` is :meth:`project`, ``[..., 2]`` is :meth:`depth`.
         """
-        self._check_points(points)
-        rotated = points @ self.rotation.transpose(-1, -2)
-        scaled = self.scale[:, None, None] * rotated
-        offset = torch.cat((self.translation, torch.zeros_like(self.translation[:, :1])), -1)
-        return scaled + offset[:, None, :]
+        return torch.cat((self.project(points), self.depth(points)[..., None]), dim=-1)
 
     def project(self, points: torch.Tensor) -> torch.Tensor:
         """Weak-perspective projection ``s (R X)_xy + t``.

@@ -12,6 +12,7 @@ import torch
 
 __all__ = [
     "ShapeError",
+    "as_dtype_of",
     "check_choice",
     "check_faces",
     "check_tensor",
@@ -46,6 +47,25 @@ def format_shape(spec: Sequence[int | str | type(Ellipsis) | None]) -> str:
         else:
             parts.append(str(dim))
     return "(" + ", ".join(parts) + (",)" if len(parts) == 1 else ")")
+
+
+def as_dtype_of(x: object, like: torch.Tensor) -> object:
+    """A bool tensor, or a floating one of another dtype, as the dtype of ``like``
+    (differentiably); anything else unchanged, for the checks that follow to name.
+
+    This is the library's rule for secondary inputs: the main input of a function (the points
+    of a solver, the prediction of a loss or metric) sets the dtype, a bool mask or visibility
+    is 0/1 weights, and other float dtypes are cast to it. Integer tensors stay errors: an
+    integer mask is more often a 0-255 image than a 0/1 one.
+
+    Example:
+        >>> as_dtype_of(torch.tensor([True, False]), torch.zeros(1, dtype=torch.float64))
+        tensor([1., 0.], dtype=torch.float64)
+    """
+    if isinstance(x, torch.Tensor) and isinstance(like, torch.Tensor) and x.dtype != like.dtype:
+        if x.dtype == torch.bool or (x.is_floating_point() and like.is_floating_point()):
+            return x.to(like.dtype)
+    return x
 
 
 def check_tensor(

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry.validation import check_choice, check_tensor
+from ttp.geometry.validation import as_dtype_of, check_choice, check_tensor
 
 REDUCTIONS = ("none", "mean", "sum")
 
@@ -70,9 +70,13 @@ def check_input(
     sizes: dict[str, int],
     ref: torch.Tensor | None = None,
     ref_name: str = "",
-) -> dict[str, int]:
-    """:func:`~ttp.geometry.check_tensor` (floating), then the dtype and device of ``ref``."""
+) -> torch.Tensor:
+    """``x`` cast to ``ref``'s dtype when it is bool or another float
+    (:func:`~ttp.geometry.as_dtype_of`), checked by :func:`~ttp.geometry.check_tensor`
+    (floating), on ``ref``'s device. Use the returned tensor."""
+    if ref is not None:
+        x = as_dtype_of(x, ref)
     check_tensor(x, name, shape, sizes=sizes)
     if ref is not None:
         check_like(x, name, ref, ref_name)
-    return sizes
+    return x

@@ -129,7 +129,7 @@ def warp_affine_ndc(
         tensor([[[[0., 0., 1., 0.]]]])
     """
     sizes = check_tensor(images, "images", ("B", "C", "H", "W"))
-    check_input(matrix, "matrix", ("B", 3, 3), sizes, images, "images")
+    matrix = check_input(matrix, "matrix", ("B", 3, 3), sizes, images, "images")
     check_choice(mode, "mode", ("bilinear", "nearest"))
     check_choice(padding_mode, "padding_mode", _PADDING)
     linear, shift = _affine_parts(matrix)
@@ -260,10 +260,10 @@ def equivariance_loss(
     """
     sizes = check_tensor(points_transformed, "points_transformed", ("B", "N", 2))
     ref, ref_name = points_transformed, "points_transformed"
-    check_input(points, "points", ("B", "N", 2), sizes, ref, ref_name)
-    check_input(matrix, "matrix", ("B", 3, 3), sizes, ref, ref_name)
+    points = check_input(points, "points", ("B", "N", 2), sizes, ref, ref_name)
+    matrix = check_input(matrix, "matrix", ("B", 3, 3), sizes, ref, ref_name)
     if visibility is not None:
-        check_input(visibility, "visibility", ("B", "N"), sizes, ref, ref_name)
+        visibility = check_input(visibility, "visibility", ("B", "N"), sizes, ref, ref_name)
     check_reduction(reduction)
     linear, shift = _affine_parts(matrix)
     target = points @ linear.transpose(-1, -2) + shift[:, None, :]
@@ -305,7 +305,9 @@ def camera_flip_loss(
         tensor(True)
     """
     sizes = check_tensor(rotation_flipped, "rotation_flipped", ("B", 3, 3))
-    check_input(rotation, "rotation", ("B", 3, 3), sizes, rotation_flipped, "rotation_flipped")
+    rotation = check_input(
+        rotation, "rotation", ("B", 3, 3), sizes, rotation_flipped, "rotation_flipped"
+    )
     check_reduction(reduction)
     batch = rotation.shape[0]
     camera = WeakPerspectiveCamera(rotation, rotation.new_zeros(batch, 2), rotation.new_ones(batch))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry.validation import check_tensor
+from ttp.geometry.validation import as_dtype_of, check_tensor
 
 from ._common import check_like, check_reduction, reduce_loss
 
@@ -43,6 +43,7 @@ def deformation_loss(
     """
     sizes = check_tensor(verts, "verts", ("B", "N", 3))
     spec = ("N", 3) if isinstance(template, torch.Tensor) and template.dim() == 2 else ("B", "N", 3)
+    template = as_dtype_of(template, verts)
     check_tensor(template, "template", spec, sizes=sizes)
     check_like(template, "template", verts, "verts")
     check_reduction(reduction)

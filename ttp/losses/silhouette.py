@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ttp.geometry.validation import check_tensor
+from ttp.geometry.validation import as_dtype_of, check_tensor
 
 from ._common import check_reduction, reduce_loss, safe_sqrt, weighted_mean
 
@@ -34,7 +34,8 @@ __all__ = [
 def _check_mask(
     mask: object, name: str, sizes: dict[str, int], ref: torch.Tensor, ref_name: str
 ) -> torch.Tensor:
-    """A ``(B, H, W)`` floating tensor on ``ref``'s device, cast to ``ref``'s dtype."""
+    """A ``(B, H, W)`` bool or floating tensor on ``ref``'s device, cast to ``ref``'s dtype."""
+    mask = as_dtype_of(mask, ref)
     check_tensor(mask, name, ("B", "H", "W"), sizes=sizes)
     if mask.device != ref.device:
         raise TypeError(f"{name}: expected device {ref.device} like {ref_name}, got {mask.device}")
@@ -87,6 +88,8 @@ def silhouette_distance_field(mask: torch.Tensor, *, threshold: float = 0.5) -> 
     """
     from scipy.ndimage import distance_transform_edt
 
+    if isinstance(mask, torch.Tensor) and mask.dtype == torch.bool:
+        mask = mask.to(torch.get_default_dtype())
     check_tensor(mask, "mask", ("B", "H", "W"))
     _, _, width = mask.shape
     inside = (mask.detach() >= threshold).cpu().numpy()

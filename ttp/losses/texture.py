@@ -23,7 +23,7 @@ def _check_images(
     render: object, image: object, mask: object | None
 ) -> tuple[dict[str, int], torch.Tensor | None]:
     sizes = check_tensor(render, "render", ("B", "C", "H", "W"))
-    check_input(image, "image", ("B", "C", "H", "W"), sizes, render, "render")
+    image = check_input(image, "image", ("B", "C", "H", "W"), sizes, render, "render")
     if mask is None:
         return sizes, None
     check_tensor(mask, "mask", ("B", "H", "W"), sizes=sizes)

@@ -7,11 +7,12 @@ size and averages over every transferred keypoint at once.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import torch
 
-from ttp.geometry import ShapeError, check_tensor, check_values
+from ttp.geometry import ShapeError, as_dtype_of, check_tensor, check_values
 
 __all__ = ["keypoint_pck", "keypoint_pck_per_keypoint", "transfer_pck"]
 
@@ -33,8 +34,6 @@ def _check_points(
 ) -> dict[str, int]:
     sizes = check_tensor(points, "points", ("B", "N", 2))
     check_tensor(target, "target", ("B", "N", 2), sizes=sizes)
-    if target.dtype != points.dtype:
-        raise TypeError(f"target: expected dtype {points.dtype} like points, got {target.dtype}")
     if not isinstance(visibility, torch.Tensor):
         raise TypeError(f"visibility: expected a torch.Tensor, got {type(visibility).__name__}")
     if visibility.dtype != torch.bool and not visibility.is_floating_point():
@@ -109,13 +108,10 @@ def keypoint_pck_per_keypoint(
         tensor([[0.5000, 0.0000],
                 [1.0000, 0.0000]])
     """
+    target, normalizer = as_dtype_of(target, points), as_dtype_of(normalizer, points)
     sizes = _check_points(points, target, visibility)
     check_tensor(normalizer, "normalizer", ("B",), sizes=sizes)
     check_values(normalizer, "normalizer", positive=True)
-    if normalizer.dtype != points.dtype:
-        raise TypeError(
-            f"normalizer: expected dtype {points.dtype} like points, got {normalizer.dtype}"
-        )
     limits = _check_thresholds(thresholds)
     weight = visibility.to(points.dtype)  # (B, N)
     correct = (_correct(points, target, normalizer, limits) * weight).sum(dim=1)  # (T, N)
@@ -232,6 +228,7 @@ def transfer_pck(
         >>> transfer_pck(points, target, torch.ones(1, 3), 256.0)
         tensor([0.3333, 0.6667, 1.0000])
     """
+    target, image_size = as_dtype_of(target, points), as_dtype_of(image_size, points)
     sizes = _check_points(points, target, visibility)
     if isinstance(image_size, torch.Tensor):
         if image_size.dim() == 0:
@@ -242,7 +239,7 @@ def transfer_pck(
                 f"image_size: expected dtype {points.dtype} like points, got {image_size.dtype}"
             )
         size = image_size
-    elif isinstance(image_size, (int, float)) and not isinstance(image_size, bool):
+    elif isinstance(image_size, numbers.Real) and not isinstance(image_size, bool):
         size = torch.full((sizes["B"],), float(image_size), dtype=points.dtype)
         size = size.to(points.device)
     else:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry import check_tensor
+from ttp.geometry import as_dtype_of, check_tensor
 from ttp.geometry.validation import check_choice, check_values
 
 __all__ = ["mask_iou"]
@@ -26,15 +26,16 @@ def mask_iou(silhouette: torch.Tensor, mask: torch.Tensor, reduction: str = "mea
     "mask IoU"), not the IoU of the pooled pixels.
 
     Args:
-        silhouette: (B, H, W) rendered silhouette in [0, 1].
-        mask: (B, H, W) ground-truth mask in [0, 1], the dtype of ``silhouette``.
+        silhouette: (B, H, W) rendered silhouette in [0, 1] (bool: 0 or 1).
+        mask: (B, H, W) ground-truth mask in [0, 1] (bool: 0 or 1), cast to the dtype of
+            ``silhouette``.
         reduction: ``"mean"`` (the mean over the batch) or ``"none"`` (one value per image).
 
     Returns:
         () the mean IoU for ``"mean"``; (B,) per-image IoUs for ``"none"``.
 
     Raises:
-        TypeError: a non-tensor, a non-floating dtype, or differing dtypes.
+        TypeError: a non-tensor or an integer dtype.
         ShapeError: the shapes are not (B, H, W) or differ.
         ValueError: an unknown ``reduction``, or values that are not finite or outside
             [0, 1] (a 0-255 mask, say).
@@ -54,12 +55,11 @@ def mask_iou(silhouette: torch.Tensor, mask: torch.Tensor, reduction: str = "mea
         >>> mask_iou(silhouette, mask, reduction="none")
         tensor([0.3333, 0.5000])
     """
+    if isinstance(silhouette, torch.Tensor) and silhouette.dtype == torch.bool:
+        silhouette = silhouette.to(torch.get_default_dtype())
     sizes = check_tensor(silhouette, "silhouette", ("B", "H", "W"))
+    mask = as_dtype_of(mask, silhouette)
     check_tensor(mask, "mask", ("B", "H", "W"), sizes=sizes)
-    if mask.dtype != silhouette.dtype:
-        raise TypeError(
-            f"mask: expected dtype {silhouette.dtype} like silhouette, got {mask.dtype}"
-        )
     check_choice(reduction, "reduction", ("mean", "none"))
     check_values(silhouette, "silhouette", low=0.0, high=1.0)
     check_values(mask, "mask", low=0.0, high=1.0)

@@ -21,7 +21,6 @@ from ttp.geometry import WeakPerspectiveCamera, so3_exp
 from ttp.geometry.validation import check_faces, check_tensor
 from ttp.render import (
     Fragments,
-    project_mesh,
     rasterize,
     render_mirrored_texture,
     render_texture,
@@ -107,7 +106,7 @@ class Reconstruction:
     @property
     def verts_ndc(self) -> torch.Tensor:
         """(B, N, 3) the vertices in the rasteriser's NDC, ``projected`` and the depth."""
-        return project_mesh(self.camera, self.vertices)
+        return self.camera.transform_points(self.vertices)
 
     def with_renders(self, renders: Renders) -> Reconstruction:
         """The same reconstruction carrying ``renders``."""

@@ -1,7 +1,9 @@
 """A differentiable rasteriser in pure PyTorch (imports only ``ttp.geometry``).
 
 Meshes arrive already projected to NDC (``x`` right, ``y`` down, ``z`` depth, nearer is smaller;
-:func:`project_mesh` does it for a weak-perspective camera). :func:`rasterize` gives the
+:meth:`WeakPerspectiveCamera.transform_points <ttp.geometry.WeakPerspectiveCamera.transform_points>`
+does it for a weak-perspective camera). A batch of meshes shares one ``faces (F, 3)``; meshes
+with different face sets are rendered one call each. :func:`rasterize` gives the
 z-buffer fragments, :func:`interpolate` carries per-vertex attributes to pixels,
 :func:`soft_silhouette` is the differentiable mask, :func:`vertex_visibility` reads the z-buffer
 at each vertex, and :func:`render_texture` / :func:`render_mirrored_texture` texture a mesh from
@@ -21,14 +23,13 @@ Example:
 from .interpolate import interpolate
 from .rasterize import Fragments, rasterize
 from .silhouette import soft_silhouette
-from .texture import TexturedRender, project_mesh, render_mirrored_texture, render_texture
+from .texture import TexturedRender, render_mirrored_texture, render_texture
 from .visibility import vertex_visibility
 
 __all__ = [
     "Fragments",
     "TexturedRender",
     "interpolate",
-    "project_mesh",
     "rasterize",
     "render_mirrored_texture",
     "render_texture",

@@ -14,7 +14,7 @@ from ._candidates import check_mesh_batch, image_hw
 from .interpolate import interpolate
 from .rasterize import Fragments, rasterize
 
-__all__ = ["TexturedRender", "project_mesh", "render_mirrored_texture", "render_texture"]
+__all__ = ["TexturedRender", "render_mirrored_texture", "render_texture"]
 
 
 class TexturedRender(NamedTuple):
@@ -22,24 +22,6 @@ class TexturedRender(NamedTuple):
 
     image: torch.Tensor
     mask: torch.Tensor
-
-
-def project_mesh(camera: WeakPerspectiveCamera, verts: torch.Tensor) -> torch.Tensor:
-    """Object-frame vertices to the NDC ``(x, y, depth)`` that the rasteriser takes.
-
-    Args:
-        camera: B weak-perspective cameras.
-        verts: (B, N, 3) object-frame vertices.
-
-    Returns:
-        (B, N, 3): ``camera.project(verts)`` and ``camera.depth(verts)``.
-
-    Example:
-        >>> cam = WeakPerspectiveCamera(torch.eye(3)[None], torch.zeros(1, 2), torch.ones(1))
-        >>> project_mesh(cam, torch.tensor([[[0.1, 0.2, 0.3]]]))
-        tensor([[[0.1000, 0.2000, 0.3000]]])
-    """
-    return torch.cat((camera.project(verts), camera.depth(verts)[..., None]), dim=-1)
 
 
 def render_texture(
@@ -63,7 +45,8 @@ def render_texture(
     (through the barycentrics) and the image.
 
     Args:
-        verts: (B, N, 3) vertices in NDC of the render (e.g. :func:`project_mesh`).
+        verts: (B, N, 3) vertices in NDC of the render (e.g. from :meth:`transform_points
+            <ttp.geometry.WeakPerspectiveCamera.transform_points>`).
         faces: (F, 3) int64 faces.
         image: (B, C, H_in, W_in) the input images, the texture source.
         points2d: (B, N, 2) each vertex's position in ``image``, NDC.
@@ -146,7 +129,7 @@ def render_mirrored_texture(
     """
     if not isinstance(camera, WeakPerspectiveCamera):
         raise TypeError(f"camera: expected a WeakPerspectiveCamera, got {type(camera).__name__}")
-    mirrored = project_mesh(camera.mirror(), verts)
+    mirrored = camera.mirror().transform_points(verts)
     return render_texture(
         mirrored, faces, image, points2d, image_size, cull_backfaces=cull_backfaces
     )

@@ -7,7 +7,7 @@ from typing import NamedTuple
 
 import torch
 
-from ttp.geometry.validation import ShapeError, check_tensor, format_shape
+from ttp.geometry.validation import ShapeError, as_dtype_of, check_tensor, format_shape
 
 
 class Correspondences(NamedTuple):
@@ -83,15 +83,6 @@ def _check_finite(x: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name}: expected finite values, got NaN or Inf")
 
 
-def _cast(x: object, dtype: torch.dtype) -> object:
-    """A floating tensor of another dtype, or a bool one, as ``dtype``; anything else as is
-    (for the checks to name)."""
-    if isinstance(x, torch.Tensor) and x.dtype != dtype:
-        if x.is_floating_point() or x.dtype == torch.bool:
-            return x.to(dtype)
-    return x
-
-
 def prepare(
     points2d: torch.Tensor,
     template: torch.Tensor,
@@ -108,8 +99,9 @@ def prepare(
     """
     sizes = check_tensor(points2d, "points2d", ("B", "N", 2))
     dtype, device = points2d.dtype, points2d.device
-    template, basis, visibility = (_cast(x, dtype) for x in (template, basis, visibility))
-    gamma = _cast(gamma, dtype)
+    template, basis, visibility, gamma = (
+        as_dtype_of(x, points2d) for x in (template, basis, visibility, gamma)
+    )
     _check_unbatched_or_batched(template, "template", ("N", 3), sizes)
     batch, n = sizes["B"], sizes["N"]
     named = {"template": template}
