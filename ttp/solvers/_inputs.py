@@ -99,6 +99,11 @@ def prepare(
     """
     sizes = check_tensor(points2d, "points2d", ("B", "N", 2))
     dtype, device = points2d.dtype, points2d.device
+    if dtype not in (torch.float32, torch.float64):
+        raise TypeError(
+            f"points2d: expected float32 or float64 (the solve's linear algebra has no "
+            f"{dtype} kernels), got {dtype}"
+        )
     template, basis, visibility, gamma = (
         as_dtype_of(x, points2d) for x in (template, basis, visibility, gamma)
     )

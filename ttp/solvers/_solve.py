@@ -158,8 +158,45 @@ def initial_state(
     return wp.State(R, t, log_s, c)
 
 
+def solvable(data: Correspondences) -> tuple[Correspondences, torch.Tensor]:
+    """``(data, valid)``: the samples whose inputs are finite and below ``finfo.max ** 0.25``
+    in magnitude (so that the normal equations cannot overflow) are ``valid`` (B,) bool; the
+    others are replaced by an empty problem (points 0, visibility 0, which the solve handles
+    and reports as not converged) so that no NaN, Inf or overflow reaches the linear algebra.
+    Gradients to the replaced samples' inputs are zero."""
+    points2d, visibility, template, basis, gamma = data
+    bound = torch.finfo(points2d.dtype).max ** 0.25
+
+    def within(x: torch.Tensor, batched: bool) -> torch.Tensor:
+        if x.numel() == 0:
+            return torch.ones((), dtype=torch.bool, device=x.device)
+        if batched:  # one flag per sample
+            return x.abs().amax(dim=tuple(range(1, x.ndim))) <= bound
+        return x.abs().amax() <= bound
+
+    valid = within(points2d, True) & within(visibility, True)
+    valid = valid & within(template, template.ndim == 3) & within(basis, basis.ndim == 4)
+    valid = valid & within(gamma, gamma.ndim == 1)
+    if bool(valid.all()):
+        return data, valid
+    zero = points2d.new_zeros(())
+    template = torch.where(
+        within(template, template.ndim == 3).reshape(-1, *[1] * 2), template, zero
+    )
+    basis = torch.where(within(basis, basis.ndim == 4).reshape(-1, *[1] * 3), basis, zero)
+    replaced = Correspondences(
+        torch.where(valid[:, None, None], points2d, zero),
+        torch.where(valid[:, None], visibility, zero),
+        template.reshape(data.template.shape),
+        basis.reshape(data.basis.shape),
+        torch.where(within(gamma, gamma.ndim == 1), gamma, zero),
+    )
+    return replaced, valid
+
+
 def solve(data: Correspondences, options: SolveOptions) -> Solved:
-    """Solve for (R, t, s, c) (c empty when rigid) and return differentiable outputs."""
+    """Solve for (R, t, s, c) (c empty when rigid) and return differentiable outputs. The
+    callers pass ``data`` through :func:`solvable` first."""
     scale_mode, init, backend = options.scale, options.init, options.backend
     max_iters, tol, generator = options.max_iters, options.tol, options.generator
     free = free_mask(data.num_modes, scale_mode, data.points2d.device)

@@ -8,7 +8,7 @@ from torch import nn
 from ttp.geometry import WeakPerspectiveCamera
 
 from ._inputs import prepare
-from ._solve import SolveOptions, solve
+from ._solve import SolveOptions, solvable, solve
 from .output import SolverOutput
 
 __all__ = ["PoseSolver"]
@@ -90,6 +90,7 @@ class PoseSolver(nn.Module):
             template).
         """
         data = prepare(points2d, template, None, visibility, 0.0, check_values=self.check_values)
+        data, valid = solvable(data)
         out = solve(data, self.options)
         camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
         points = data.deform(out.coefficients)
@@ -103,6 +104,6 @@ class PoseSolver(nn.Module):
             points,
             projected,
             cost,
-            out.converged,
+            out.converged & valid,
             out.iterations,
         )

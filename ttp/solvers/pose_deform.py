@@ -9,7 +9,7 @@ from ttp.geometry import WeakPerspectiveCamera
 from ttp.geometry.validation import check_choice
 
 from ._inputs import Correspondences, prepare
-from ._solve import SolveOptions, ridge_coefficients, solve
+from ._solve import SolveOptions, ridge_coefficients, solvable, solve
 from .output import SolverOutput
 
 __all__ = ["PoseDeformSolver"]
@@ -124,6 +124,7 @@ class PoseDeformSolver(nn.Module):
         data = prepare(
             points2d, template, basis, visibility, self.gamma, check_values=self.check_values
         )
+        data, valid = solvable(data)
         if self.method == "joint" or data.num_modes == 0:
             out = solve(data, self.options)
             c, converged, iterations = out.coefficients, out.converged, out.iterations
@@ -154,6 +155,6 @@ class PoseDeformSolver(nn.Module):
             vertices,
             projected,
             cost,
-            converged,
+            converged & valid,
             iterations,
         )

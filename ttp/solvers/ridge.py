@@ -8,7 +8,7 @@ from torch import nn
 from ttp.geometry import WeakPerspectiveCamera
 
 from ._inputs import prepare
-from ._solve import ridge_coefficients
+from ._solve import ridge_coefficients, solvable
 from .output import SolverOutput
 
 __all__ = ["RidgeDeformSolver"]
@@ -64,8 +64,8 @@ class RidgeDeformSolver(nn.Module):
 
         Returns:
             The :class:`~ttp.solvers.SolverOutput`: the given camera, the (B, K)
-            ``coefficients``, ``iterations`` 0, and ``converged`` where the coefficients are
-            finite.
+            ``coefficients``, ``iterations`` 0, and ``converged`` where the inputs are finite
+            and not too large (see :doc:`/solvers`) and the coefficients finite.
         """
         if not isinstance(camera, WeakPerspectiveCamera):
             raise TypeError(
@@ -90,6 +90,7 @@ class RidgeDeformSolver(nn.Module):
             camera = WeakPerspectiveCamera(
                 *(x.to(points2d.dtype) for x in (camera.rotation, camera.translation, camera.scale))
             )
+        data, valid = solvable(data)
         c = ridge_coefficients(data, camera.rotation, camera.translation, camera.scale)
         vertices = data.deform(c)
         projected = camera.project(vertices)
@@ -101,6 +102,6 @@ class RidgeDeformSolver(nn.Module):
             vertices,
             projected,
             data.objective(projected, c),
-            torch.isfinite(c).all(-1),
+            torch.isfinite(c).all(-1) & valid,
             torch.zeros(c.shape[0], dtype=torch.int64, device=c.device),
         )
