@@ -390,3 +390,17 @@ def test_mask_losses_errors():
         soft_iou_loss(torch.zeros(2, 1, 4, 4), s)
     with pytest.raises(TypeError, match=r"silhouette: expected a torch\.Tensor"):
         mask_loss([[0.0]], s)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_points_are_an_error(bad):
+    """A NaN point used to give a finite coverage loss and to crash grid_sample's backward in
+    the consistency loss; both now name the argument."""
+    mask = torch.zeros(1, 8, 8)
+    mask[0, 2:6, 2:6] = 1.0
+    points = torch.zeros(1, 3, 2)
+    points[0, 1, 0] = bad
+    with pytest.raises(ValueError, match="points: expected finite values"):
+        chamfer_coverage_loss(points, mask)
+    with pytest.raises(ValueError, match="points: expected finite values"):
+        chamfer_consistency_loss(points, silhouette_distance_field(mask))

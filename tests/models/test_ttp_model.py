@@ -204,6 +204,9 @@ def test_errors() -> None:
         TTP(verts, faces, init_scale=0.0, encoder=encoder)
     with pytest.raises(TypeError, match="encoder: expected a module with out_channels"):
         TTP(verts, faces, encoder=torch.nn.Identity())
+    # checked at construction, not at the first forward
+    with pytest.raises(TypeError, match=r"solver: expected a PoseDeformSolver .*got 'joint'"):
+        TTP(verts, faces, encoder=encoder, solver="joint")
     model = TTP(verts, faces, num_basis=1, encoder=encoder)
     with pytest.raises(ShapeError, match="image"):
         model(torch.rand(2, 1, 16, 16))

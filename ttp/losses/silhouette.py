@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ttp.geometry.validation import as_dtype_of, check_tensor
+from ttp.geometry.validation import as_dtype_of, check_tensor, check_values
 
 from ._common import check_reduction, reduce_loss, safe_sqrt, weighted_mean
 
@@ -43,9 +43,12 @@ def _check_mask(
 
 
 def _check_points(points: object) -> dict[str, int]:
+    """``(B, N, 2)`` with N > 0 and finite: a NaN point would be clamped into the image by
+    the sampling and give a finite, wrong loss (or crash ``grid_sample``'s backward)."""
     sizes = check_tensor(points, "points", ("B", "N", 2))
     if sizes["N"] == 0:
         raise ValueError("points: expected at least one point, got shape (B, 0, 2)")
+    check_values(points, "points")
     return sizes
 
 

@@ -102,7 +102,7 @@ class TTP(MeshReconstructor):
         *,
         num_basis: int = 16,
         encoder: torch.nn.Module | None = None,
-        solver: torch.nn.Module | None = None,
+        solver: PoseDeformSolver | None = None,
         learn_template: bool = True,
         basis_init: float = 1e-2,
         init_scale: float = 0.4,
@@ -145,6 +145,11 @@ class TTP(MeshReconstructor):
             self.register_parameter("basis", None)
         if solver is None:
             solver = PoseDeformSolver(n_iters=4, gamma=1e-2, method="alternate", check_values=False)
+        if not isinstance(solver, PoseDeformSolver):
+            raise TypeError(
+                f"solver: expected a PoseDeformSolver (e.g. PoseDeformSolver(method='joint')), "
+                f"got {solver!r}"
+            )
         self.solver = solver
 
     @property
