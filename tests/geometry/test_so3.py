@@ -50,6 +50,7 @@ from ttp.geometry import (
 )
 from ttp.geometry._series import (
     ASIN_OVER,
+    ATAN_OVER,
     INVERSE_JACOBIAN_COEFFICIENT,
     ONE_MINUS_COS_OVER_THETA2,
     SIN_OVER_THETA,
@@ -702,6 +703,43 @@ def test_geodesic_distance_float32_gradients_match_float64(generator):
     g32 = weighted_gradient(lambda a: geodesic_distance(a, R2), R1)
     g64 = weighted_gradient(lambda a: geodesic_distance(a, R2.to(F64)), R1.to(F64))
     assert relative_error(g32, g64).max() < 2e-5
+
+
+def _mp_rotation(w: torch.Tensor) -> list[list[mpmath.mpf]]:
+    """``exp(hat(w))`` in 40 digits (Rodrigues)."""
+    with mpmath.workdps(40):
+        x, y, z = (mpmath.mpf(float(v)) for v in w)
+        theta = mpmath.sqrt(x * x + y * y + z * z)
+        K = mpmath.matrix([[0, -z, y], [z, 0, -x], [-y, x, 0]]) / theta
+        R = mpmath.eye(3) + mpmath.sin(theta) * K + (1 - mpmath.cos(theta)) * K * K
+        return [[R[i, j] for j in range(3)] for i in range(3)]
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32], ids=["f64", "f32"])
+def test_so3_log_as_accurate_below_its_series_switch_as_above(dtype, generator):
+    """Around the atan series' switch, so3_log of the correctly rounded rotation is within
+    2 eps of the angle (relative) and the Jacobian of log(exp(w)) within 4 eps of the
+    identity, on both sides. With five series terms the float64 errors just below the switch
+    were 253 eps and 2726 eps (kornia, roma and PyTorch3D stay within about 2 eps)."""
+    eps = torch.finfo(dtype).eps
+    switch = math.atan(math.sqrt(ATAN_OVER.threshold(dtype)))
+    for relative in (0.9, 0.99, 0.999, 1.001, 1.01, 1.1):
+        axis = torch.randn(3, generator=generator, dtype=F64)
+        w = axis / axis.norm() * switch * relative
+        R = torch.tensor([[float(v) for v in row] for row in _mp_rotation(w)], dtype=dtype)
+        value_error = (so3_log(R).double() - w).abs().max() / (eps * switch)
+        assert value_error < 2.0, (relative, value_error)
+        J = torch.autograd.functional.jacobian(lambda x: so3_log(so3_exp(x)), w.to(dtype))
+        jacobian_error = (J.double() - torch.eye(3, dtype=F64)).abs().max() / eps
+        assert jacobian_error < 4.0, (relative, jacobian_error)
+
+
+def test_long_series_equals_horner():
+    """The cumulative-product evaluation of a long series is the polynomial."""
+    f = SeriesFunction(lambda x: x, [1.0 / (k + 1) for k in range(12)])
+    x = torch.linspace(0, 0.5, 11, dtype=F64)
+    expected = sum(x**k / (k + 1) for k in range(11))
+    torch.testing.assert_close(f.series(x), expected, rtol=1e-15, atol=0)
 
 
 def test_so3_log_gradient_at_identity_is_vee(dtype, device):

@@ -24,34 +24,45 @@ import torch
 
 
 class SeriesFunction:
-    """``f(x)`` from a closed form and the first six Taylor coefficients in ``x``.
+    """``f(x)`` from a closed form and the first ``M + 1`` Taylor coefficients in ``x``.
 
     Args:
         closed_form: evaluates ``f`` for ``x`` away from zero.
-        coefficients: ``c_0 .. c_5``; ``c_0 .. c_4`` are summed near zero and ``c_5`` sets the
-            threshold (see the module docstring).
+        coefficients: ``c_0 .. c_M``; ``c_0 .. c_{M-1}`` are summed near zero and ``c_M`` sets
+            the threshold (see the module docstring; there ``M = 5``). A series whose
+            coefficients shrink slowly (``atan(t)/t``: ``1 / (2k + 1)``) needs more terms for
+            its truncation error to reach ``eps`` near the threshold.
     """
 
     def __init__(
         self, closed_form: Callable[[torch.Tensor], torch.Tensor], coefficients: Sequence[float]
     ) -> None:
-        if len(coefficients) != 6:
-            raise ValueError(f"coefficients: expected 6 values, got {len(coefficients)}")
+        if len(coefficients) < 3:
+            raise ValueError(f"coefficients: expected at least 3 values, got {len(coefficients)}")
         self.closed_form = closed_form
-        self.coefficients = tuple(float(c) for c in coefficients[:5])
-        self._relative_c5 = abs(coefficients[5] / coefficients[0])
+        self.coefficients = tuple(float(c) for c in coefficients[:-1])
+        self._order = len(coefficients) - 1
+        self._relative_last = abs(coefficients[-1] / coefficients[0])
         self._thresholds: dict[torch.dtype, float] = {}
 
     def threshold(self, dtype: torch.dtype) -> float:
         """The value of ``x`` below which the series is used, for ``dtype``."""
         if dtype not in self._thresholds:
-            eps = torch.finfo(dtype).eps
-            self._thresholds[dtype] = (eps / self._relative_c5) ** (1.0 / 6.0)
+            eps, m = torch.finfo(dtype).eps, self._order
+            if m == 5:  # truncation error against the closed form's derivative error
+                self._thresholds[dtype] = (eps / self._relative_last) ** (1.0 / (m + 1))
+            else:  # a long series: its derivative's truncation error m c_m x^(m-1) at eps
+                self._thresholds[dtype] = (eps / (m * self._relative_last)) ** (1.0 / (m - 1))
         return self._thresholds[dtype]
 
     def series(self, x: torch.Tensor) -> torch.Tensor:
         c = self.coefficients
-        return c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4])))
+        if len(c) == 5:  # Horner, written out (the form every five-term series has always had)
+            return c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4])))
+        # a long series: the powers by one cumulative product, summed smallest first
+        powers = x.unsqueeze(-1).expand(*x.shape, len(c) - 1).cumprod(-1)
+        tail = powers * x.new_tensor(c[1:])
+        return c[0] + tail.flip(-1).sum(-1)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         thr = self.threshold(x.dtype)
@@ -131,9 +142,13 @@ ASIN_OVER = SeriesFunction(
     _asin_over,
     [math.factorial(2 * k) / (4**k * math.factorial(k) ** 2 * (2 * k + 1)) for k in range(6)],
 )
+#: terms of the ``atan(t) / t`` series: its coefficients ``1 / (2k + 1)`` shrink slowly, and
+#: with five terms so3_log erred by 250 eps in value and 2700 eps in its Jacobian just below
+#: the switch (float64); with 24 both stay within a few eps on either side (tests/geometry)
+ATAN_TERMS = 24
 #: ``atan(t) / t`` as a function of ``x = t^2`` (so3_log's small-angle branch, with
 #: ``t = |v| / c = tan(theta)``, the same function as its closed form off the manifold too)
-ATAN_OVER = SeriesFunction(_atan_over, _alternating([2 * k + 1 for k in range(6)]))
+ATAN_OVER = SeriesFunction(_atan_over, _alternating([2 * k + 1 for k in range(ATAN_TERMS + 1)]))
 #: ``cos(theta / 2)``
 COS_HALF = SeriesFunction(_cos_half, _alternating([4**k * math.factorial(2 * k) for k in range(6)]))
 #: ``sin(theta / 2) / theta``

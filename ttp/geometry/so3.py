@@ -172,10 +172,12 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
         :math:`\theta = \pi` the axis sign is ambiguous; it returns :math:`+\pi a` for the
         axis :math:`a` whose largest component is positive, with finite gradients (the map
         itself is discontinuous there, so no gradient is "the" gradient). The series
-        threshold on :math:`\tau^2` is derived per dtype as in ``ttp.geometry._series``
-        (about 0.10 in float32, 0.0037 in float64). The gradient's component along the
-        manifold is continuous everywhere but at pi; its off-manifold component (for inputs
-        that are not rotations) changes where the third branch takes over, at pi/2.
+        threshold on :math:`\tau^2` is derived per dtype from the series' 24 terms (about
+        0.52 in float32, 0.22 in float64, angles 0.62 and 0.43), and both branches are within
+        about 2 eps of the exact logarithm in value and Jacobian on either side of it. The
+        gradient's component along the manifold is continuous everywhere but at pi; its
+        off-manifold component (for inputs that are not rotations) changes where the third
+        branch takes over, at pi/2.
 
     Example:
         >>> w = torch.tensor([0.3, -0.2, 0.1])
