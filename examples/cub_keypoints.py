@@ -36,7 +36,13 @@ import numpy as np
 import torch
 
 from ttp.metrics import keypoint_pck_per_keypoint, similarity_align
-from ttp.models import DeformableShapeModel, fit_shape_model
+from ttp.models import (
+    DeformableShapeModel,
+    atomic_save_figure,
+    atomic_write_text,
+    check_writable_directory,
+    fit_shape_model,
+)
 from ttp.solvers import PoseDeformSolver
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -419,7 +425,7 @@ def figure(
             ax.set_title(f"{name}: {title}", fontsize=9)
         axes[row, 0].legend(fontsize=7, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    atomic_save_figure(fig, path, dpi=90)
     plt.close(fig)
     return [k + 1 for k in order]
 
@@ -541,6 +547,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    try:  # before any work
+        check_writable_directory(args.out)
+    except OSError as error:
+        parser.error(f"--out: {error}")
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
     iterations = args.iterations or (QUICK_ITERATIONS if args.quick else FULL_ITERATIONS)
@@ -648,7 +658,6 @@ def main() -> None:
         largest = model
 
     figures = {}
-    args.out.mkdir(parents=True, exist_ok=True)
     if largest is not None:
         with torch.no_grad():
             rows = torch.as_tensor(subset(len(u_train), 2000))
@@ -696,15 +705,16 @@ def main() -> None:
         "python": platform.python_version(),
         "commit": _commit(),
     }
-    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    atomic_write_text(json.dumps(metrics, indent=2), args.out / "metrics.json")
     table = _table(metrics)
     protocol = metrics["protocol"]
-    (args.out / "results.md").write_text(
+    atomic_write_text(
         f"# CUB hide-one-keypoint PCK ({source}{', quick' if args.quick else ''})\n\n"
         f"{protocol['queries']} queries from {protocol['test_images_evaluated']} test images; "
         f"train {metrics['split']['train_images']} images (x2 with flips); "
         f"{iterations} cost evaluations per fit; {args.threads} threads; "
-        f"wall time {metrics['wall_seconds']:.0f} s.\n\n{table}\n"
+        f"wall time {metrics['wall_seconds']:.0f} s.\n\n{table}\n",
+        args.out / "results.md",
     )
     print(table)
     print(f"wrote metrics.json, results.md and shape_modes.png to {args.out}")

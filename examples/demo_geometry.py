@@ -30,6 +30,7 @@ from ttp.geometry import (
     so3_log,
     vertex_normals,
 )
+from ttp.models import atomic_save_figure, atomic_write_text, check_writable_directory
 
 
 def sphere_template() -> tuple[torch.Tensor, torch.Tensor]:
@@ -63,7 +64,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--views", type=int, default=8)
     args = parser.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        check_writable_directory(args.out)
+    except OSError as error:
+        parser.error(f"--out: {error}")
     start = time.perf_counter()
     g = torch.Generator().manual_seed(args.seed)
 
@@ -106,7 +110,7 @@ def main() -> None:
         },
         "seconds": round(time.perf_counter() - start, 3),
     }
-    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    atomic_write_text(json.dumps(report, indent=2), args.out / "report.json")
     _figure(image, mirrored, args.out / "views.png")
     print(json.dumps(report, indent=2))
     print(f"wrote {args.out / 'report.json'} and {args.out / 'views.png'}")
@@ -129,7 +133,7 @@ def _figure(image: torch.Tensor, mirrored: torch.Tensor, path: Path) -> None:
             ax.set_aspect("equal")
             ax.set_title(f"{title} {i}")
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
+    atomic_save_figure(fig, path, dpi=80)
     plt.close(fig)
 
 

@@ -41,7 +41,9 @@ from ttp.geometry import WeakPerspectiveCamera, so3_exp
 from ttp.metrics import nrsfm_error, stack_frames
 from ttp.models import (
     DeformableShapeModel,
+    atomic_write,
     camera_frame_shapes,
+    check_writable_directory,
     fit_shape_model,
     object_frame_shapes,
 )
@@ -74,13 +76,23 @@ def parse_args() -> argparse.Namespace:
         default=0.0,
         help="weight tying the solved rotations to the factorisation's",
     )
-    parser.add_argument("--out", type=Path, default=None, help="output FILE.npz")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output FILE.npz (.npz is added when missing)"
+    )
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--frames", type=int, default=120, help="synthetic: number of frames")
     parser.add_argument("--points", type=int, default=30, help="synthetic: number of points")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    return parser.parse_args()
+    args = parser.parse_args()
+    if args.out is not None:  # before any work; np.savez would append .npz, so add it here
+        if args.out.suffix != ".npz":
+            args.out = args.out.with_name(args.out.name + ".npz")
+        try:
+            check_writable_directory(args.out.parent)
+        except OSError as error:
+            parser.error(f"--out: {error}")
+    return args
 
 
 def load_sequence(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -205,9 +217,10 @@ def main() -> None:
             "the one to compare where the camera is fixed, as in dance)"
         )
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         arrays = {k: v.detach().cpu().numpy() for k, v in result.items()}
-        np.savez(args.out, summary=json.dumps(summary), **arrays)
+        atomic_write(
+            args.out, lambda f: np.savez(f, summary=json.dumps(summary), **arrays), binary=True
+        )
         print(f"wrote {args.out}")
 
 

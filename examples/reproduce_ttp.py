@@ -67,8 +67,10 @@ from ttp.models import (
     TrainConfig,
     Trainer,
     atomic_save,
+    atomic_save_figure,
     atomic_write_text,
     canonical_view,
+    check_writable_directory,
     per_image_metrics,
     seed_everything,
     summarize,
@@ -203,12 +205,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def _check_writable(parser: argparse.ArgumentParser, out: Path) -> None:
     """Fail before any work when ``--out`` cannot be created or written."""
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-test-{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
+        check_writable_directory(out)
     except OSError as error:
-        parser.error(f"--out: {out} is not a writable directory ({error.strerror or error})")
+        parser.error(f"--out: {error}")
 
 
 def make_data(args: argparse.Namespace, *, progress: bool = False):
@@ -432,15 +431,11 @@ def training_figure(runs: Path, methods: list[str], path: Path) -> None:
 
 
 def save_figure(fig, path: Path) -> None:
-    """``fig.savefig`` through a temporary file and a rename (never a half-written PNG)."""
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    """Write the figure atomically (never a half-written PNG) and close it."""
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
+        atomic_save_figure(fig, path, dpi=110)
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
 
 
 def rotation_figure(errors: dict[str, torch.Tensor], path: Path) -> None:

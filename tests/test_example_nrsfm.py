@@ -92,3 +92,14 @@ def test_npz_input_and_bad_input(tmp_path: Path) -> None:
     (tmp_path / "bad.txt").write_text("W")
     bad = _run(str(tmp_path / "bad.txt"))
     assert bad.returncode != 0 and ".mat or .npz" in bad.stderr
+
+
+def test_out_writes_exactly_the_path_it_prints(tmp_path: Path) -> None:
+    """``--out results`` used to print "wrote results" and write results.npz; the suffix is
+    now added before the run, printed as written, and the write leaves no temporary file."""
+    result = _run("--frames", "12", "--points", "8", "--k", "1", "--iterations", "3",
+                  "--out", str(tmp_path / "results"))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    written = tmp_path / "results.npz"
+    assert f"wrote {written}" in result.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.npz"]

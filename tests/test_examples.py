@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -70,21 +72,25 @@ def test_reproduce_ttp_tiny(tmp_path: Path) -> None:
     assert not list(out.rglob("*.tmp*")), "a temporary file was left behind"
 
 
-def test_reproduce_ttp_reports_an_unwritable_out_first(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("script", "args", "out"),
+    [
+        ("reproduce_ttp.py", ["--tiny"], "out"),
+        ("demo_geometry.py", [], "out"),
+        ("cub_keypoints.py", ["--quick", "--synthetic"], "out"),
+        ("nrsfm.py", [], "out/result.npz"),
+    ],
+)
+def test_every_tool_reports_an_unwritable_out_first(tmp_path: Path, script, args, out) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("")
     result = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "examples" / "reproduce_ttp.py"),
-            "--tiny",
-            "--out",
-            str(blocker / "out"),
-        ],
+        [sys.executable, str(ROOT / "examples" / script), *args, "--out", str(blocker / out)],
         capture_output=True,
         text=True,
         timeout=120,
     )
-    assert result.returncode == 2
+    assert result.returncode == 2, result.stderr
     assert "--out" in result.stderr and "not a writable directory" in result.stderr
-    assert "rendering" not in result.stderr  # reported before any work
+    assert result.stdout == ""  # reported before any work
+    assert "rendering" not in result.stderr

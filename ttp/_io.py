@@ -43,3 +43,28 @@ def atomic_save(obj: object, path: str | os.PathLike) -> None:
 def atomic_write_text(text: str, path: str | os.PathLike) -> None:
     """Write a text file atomically, like :func:`atomic_save`."""
     atomic_write(path, lambda f: f.write(text), binary=False)
+
+
+def check_writable_directory(path: str | os.PathLike) -> Path:
+    """Create ``path`` (and its parents) and prove it writable with a probe file, so that a
+    command-line tool fails before any work rather than after it.
+
+    Raises:
+        OSError: the directory cannot be created or written; the message names it.
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise OSError(f"{path} is not a writable directory ({error.strerror or error})") from None
+    return path
+
+
+def atomic_save_figure(figure: object, path: str | os.PathLike, **savefig: object) -> None:
+    """``figure.savefig`` (matplotlib) to ``path`` atomically, in the format of its suffix."""
+    path = Path(path)
+    fmt = path.suffix.lstrip(".") or "png"
+    atomic_write(path, lambda f: figure.savefig(f, format=fmt, **savefig), binary=True)

@@ -8,8 +8,9 @@
   :func:`evaluate` gives the test metrics.
 - :class:`ResNet18Encoder`: the image encoder; :class:`SoftArgmaxPointHead`, TTP's optional
   spatial head.
-- :func:`atomic_save`, :func:`atomic_write_text`: files written so that a killed process
-  leaves the old file or the new one, never half of one.
+- :func:`atomic_save`, :func:`atomic_write_text`, :func:`atomic_write`,
+  :func:`atomic_save_figure`: files written so that a killed process leaves the old file or
+  the new one, never half of one; :func:`check_writable_directory` fails before any work.
 
 - :class:`DeformableShapeModel`: a template and a deformation basis whose weak-perspective
   cameras and coefficients are solved per image by :class:`~ttp.solvers.PoseDeformSolver`.
@@ -25,7 +26,13 @@ Example:
     torch.Size([4, 2])
 """
 
-from ttp._io import atomic_save, atomic_write_text
+from ttp._io import (
+    atomic_save,
+    atomic_save_figure,
+    atomic_write,
+    atomic_write_text,
+    check_writable_directory,
+)
 
 from .cmr import CMRBaseline
 from .encoder import ResNet18Encoder
@@ -72,9 +79,12 @@ __all__ = [
     "Trainer",
     "TrainingObjective",
     "atomic_save",
+    "atomic_save_figure",
+    "atomic_write",
     "atomic_write_text",
     "camera_frame_shapes",
     "canonical_view",
+    "check_writable_directory",
     "evaluate",
     "fit_shape_model",
     "object_frame_shapes",
