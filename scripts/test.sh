@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The default test run: set up .venv/ if needed, lint with ruff, run the test suite (which
-# includes the docstring examples and a warnings-as-errors Sphinx build), then smoke-run the
-# benchmarks once at tiny sizes. Extra arguments go to pytest.
+# includes the docstring examples and a warnings-as-errors Sphinx build) but the tests marked
+# slow, then smoke-run the benchmarks once at tiny sizes. Extra arguments go to pytest.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -13,8 +13,8 @@ echo "== ruff"
 "$py" -m ruff check ttp tests benchmarks examples docs
 "$py" -m ruff format --check ttp tests benchmarks examples docs
 
-echo "== pytest"
-"$py" -m pytest -q "$@"
+echo "== pytest (not the tests marked slow: scripts/test_slow.sh runs those)"
+"$py" -m pytest -q -m "not slow" "$@"
 
 # The tests whose results a CPU could change (data generation, caches, training and resume)
 # once more under another BLAS code path, torch's scalar kernels and one thread, so that a

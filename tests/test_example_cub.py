@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from builders import shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,6 +32,7 @@ def _run(command: list[str]) -> tuple[subprocess.CompletedProcess[str], float]:
     return result, cpu
 
 
+@pytest.mark.slow  # 34 s; test_cub_keypoints_synthetic_fallback smoke-runs the script
 def test_cub_keypoints_quick(tmp_path: Path) -> None:
     data = shared_data_dir()
     has_cub = (data / "cub" / "part_locs.txt").is_file()
