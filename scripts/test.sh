@@ -10,8 +10,8 @@ py="$root/.venv/bin/python"
 export TTP_SHARED_DATA=${TTP_SHARED_DATA:-$root/../shared/data}
 
 echo "== ruff"
-"$py" -m ruff check ttp tests benchmarks examples docs
-"$py" -m ruff format --check ttp tests benchmarks examples docs
+"$py" -m ruff check ttp tests benchmarks examples docs scripts
+"$py" -m ruff format --check ttp tests benchmarks examples docs scripts
 
 echo "== pytest (not the tests marked slow: scripts/test_slow.sh runs those)"
 "$py" -m pytest -q -m "not slow" "$@"

@@ -71,3 +71,13 @@ def test_half_precision_is_refused(dtype):
     p = _problem()
     with pytest.raises(TypeError, match=r"points2d: expected float32 or float64"):
         PoseDeformSolver()(p.points2d.to(dtype), p.template.to(dtype), p.basis.to(dtype))
+
+
+def test_negative_visibility_unchecked_is_not_converged():
+    """Negative weights made the normal equations indefinite: a raw SVD error before."""
+    p = _problem()
+    visibility = p.visibility.clone()
+    visibility[2, :3] = -0.5
+    out = PoseDeformSolver(check_values=False)(p.points2d, p.template, p.basis, visibility)
+    assert out.converged.tolist() == [True, True, False, True]
+    assert torch.isfinite(out.rotation).all()

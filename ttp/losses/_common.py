@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry.validation import as_dtype_of, check_choice, check_tensor
+from ttp.geometry.validation import as_dtype_of, check_choice, check_tensor, check_values
 
 REDUCTIONS = ("none", "mean", "sum")
 
@@ -70,13 +70,18 @@ def check_input(
     sizes: dict[str, int],
     ref: torch.Tensor | None = None,
     ref_name: str = "",
+    *,
+    low: float | None = None,
+    high: float | None = None,
 ) -> torch.Tensor:
     """``x`` cast to ``ref``'s dtype when it is bool or another float
     (:func:`~ttp.geometry.as_dtype_of`), checked by :func:`~ttp.geometry.check_tensor`
-    (floating), on ``ref``'s device. Use the returned tensor."""
+    (floating), on ``ref``'s device, finite and within ``[low, high]``
+    (:func:`~ttp.geometry.check_values`). Use the returned tensor."""
     if ref is not None:
         x = as_dtype_of(x, ref)
     check_tensor(x, name, shape, sizes=sizes)
     if ref is not None:
         check_like(x, name, ref, ref_name)
+    check_values(x, name, low=low, high=high)
     return x

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ttp.geometry.validation import check_tensor
+from ttp.geometry.validation import check_tensor, check_values
 
 from ._common import check_reduction, reduce_loss, safe_sqrt
 
@@ -140,6 +140,11 @@ class ARAPLoss(nn.Module):
                 f"{name}: expected device {self.template.device} like the template, "
                 f"got {verts.device}"
             )
+        if verts.dtype not in (torch.float32, torch.float64):
+            raise TypeError(
+                f"{name}: expected float32 or float64 (the SVD needs it), got {verts.dtype}"
+            )
+        check_values(verts, name)
 
     def best_rotations(self, verts: torch.Tensor) -> torch.Tensor:
         r"""The rotations :math:`R_i` of the local step (Kabsch), without gradients.

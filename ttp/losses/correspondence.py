@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ttp.geometry.validation import as_dtype_of, check_tensor
+from ttp.geometry.validation import as_dtype_of, check_tensor, check_values
 
 from ._common import check_input, check_reduction, reduce_loss, weighted_mean
 
@@ -54,9 +54,12 @@ def cycle_loss(
         (tensor(0.5000), tensor(0.))
     """
     sizes = check_tensor(points, "points", ("B", "N", 2))
+    check_values(points, "points")
     projected = check_input(projected, "projected", ("B", "N", 2), sizes, points, "points")
     if visibility is not None:
-        visibility = check_input(visibility, "visibility", ("B", "N"), sizes, points, "points")
+        visibility = check_input(
+            visibility, "visibility", ("B", "N"), sizes, points, "points", low=0.0, high=1.0
+        )
     check_reduction(reduction)
     residual = points - projected
     values = weighted_mean((residual * residual).sum(-1), visibility, dim=1)
@@ -98,6 +101,8 @@ def visibility_loss(
     sizes = check_tensor(visibility, "visibility", ("B", "N"))
     target = as_dtype_of(target, visibility)
     check_tensor(target, "target", ("B", "N"), sizes=sizes)
+    check_values(visibility, "visibility", low=0.0, high=1.0)
+    check_values(target, "target", low=0.0, high=1.0)
     if target.device != visibility.device:
         raise TypeError(
             f"target: expected device {visibility.device} like visibility, got {target.device}"
@@ -150,12 +155,15 @@ def keypoint_reprojection_loss(
         tensor(0.1000)
     """
     sizes = check_tensor(points, "points", ("B", "N", 2))
+    check_values(points, "points")
     keypoints = check_input(keypoints, "keypoints", ("B", "P", 2), sizes, points, "points")
     keypoint_matrix = check_input(
         keypoint_matrix, "keypoint_matrix", ("P", "N"), sizes, points, "points"
     )
     if visibility is not None:
-        visibility = check_input(visibility, "visibility", ("B", "P"), sizes, points, "points")
+        visibility = check_input(
+            visibility, "visibility", ("B", "P"), sizes, points, "points", low=0.0, high=1.0
+        )
     check_reduction(reduction)
     predicted = torch.einsum("pn,bnd->bpd", keypoint_matrix, points)
     values = weighted_mean((predicted - keypoints).abs().sum(-1), visibility, dim=1)

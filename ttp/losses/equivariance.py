@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from ttp.geometry import WeakPerspectiveCamera, geodesic_distance
-from ttp.geometry.validation import check_choice, check_tensor
+from ttp.geometry.validation import check_choice, check_tensor, check_values
 
 from ._common import check_input, check_reduction, reduce_loss, weighted_mean
 
@@ -259,6 +259,7 @@ def equivariance_loss(
         tensor(0.)
     """
     sizes = check_tensor(points_transformed, "points_transformed", ("B", "N", 2))
+    check_values(points_transformed, "points_transformed")
     ref, ref_name = points_transformed, "points_transformed"
     points = check_input(points, "points", ("B", "N", 2), sizes, ref, ref_name)
     matrix = check_input(matrix, "matrix", ("B", 3, 3), sizes, ref, ref_name)
@@ -305,6 +306,7 @@ def camera_flip_loss(
         tensor(True)
     """
     sizes = check_tensor(rotation_flipped, "rotation_flipped", ("B", 3, 3))
+    check_values(rotation_flipped, "rotation_flipped")
     rotation = check_input(
         rotation, "rotation", ("B", 3, 3), sizes, rotation_flipped, "rotation_flipped"
     )

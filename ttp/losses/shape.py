@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry.validation import as_dtype_of, check_tensor
+from ttp.geometry.validation import as_dtype_of, check_tensor, check_values
 
 from ._common import check_like, check_reduction, reduce_loss
 
@@ -42,10 +42,12 @@ def deformation_loss(
         tensor(0.5000)
     """
     sizes = check_tensor(verts, "verts", ("B", "N", 3))
+    check_values(verts, "verts")
     spec = ("N", 3) if isinstance(template, torch.Tensor) and template.dim() == 2 else ("B", "N", 3)
     template = as_dtype_of(template, verts)
     check_tensor(template, "template", spec, sizes=sizes)
     check_like(template, "template", verts, "verts")
+    check_values(template, "template")
     check_reduction(reduction)
     displacement = verts - template
     squared = (displacement * displacement).sum(-1)

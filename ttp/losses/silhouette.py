@@ -32,13 +32,21 @@ __all__ = [
 
 
 def _check_mask(
-    mask: object, name: str, sizes: dict[str, int], ref: torch.Tensor, ref_name: str
+    mask: object,
+    name: str,
+    sizes: dict[str, int],
+    ref: torch.Tensor,
+    ref_name: str,
+    *,
+    high: float | None = 1.0,
 ) -> torch.Tensor:
-    """A ``(B, H, W)`` bool or floating tensor on ``ref``'s device, cast to ``ref``'s dtype."""
+    """A ``(B, H, W)`` bool or floating tensor on ``ref``'s device, cast to ``ref``'s dtype,
+    with values in ``[0, high]``."""
     mask = as_dtype_of(mask, ref)
     check_tensor(mask, name, ("B", "H", "W"), sizes=sizes)
     if mask.device != ref.device:
         raise TypeError(f"{name}: expected device {ref.device} like {ref_name}, got {mask.device}")
+    check_values(mask, name, low=0.0, high=high)
     return mask.to(ref.dtype)
 
 
@@ -148,7 +156,7 @@ def chamfer_consistency_loss(
                  [0.5000, 0.0000]]])
     """
     sizes = _check_points(points)
-    field = _check_mask(distance_field, "distance_field", sizes, points, "points")
+    field = _check_mask(distance_field, "distance_field", sizes, points, "points", high=None)
     check_reduction(reduction)
     height, width = field.shape[-2:]
     limit = points.new_tensor([1.0 - 1.0 / width, 1.0 - 1.0 / height])
@@ -287,6 +295,7 @@ def mask_loss(
         tensor(0.2500)
     """
     sizes = check_tensor(silhouette, "silhouette", ("B", "H", "W"))
+    check_values(silhouette, "silhouette", low=0.0, high=1.0)
     m = _check_mask(mask, "mask", sizes, silhouette, "silhouette")
     check_reduction(reduction)
     return reduce_loss((silhouette - m).abs().flatten(1).mean(-1), reduction)
@@ -318,6 +327,7 @@ def soft_iou_loss(
         tensor(0.5000)
     """
     sizes = check_tensor(silhouette, "silhouette", ("B", "H", "W"))
+    check_values(silhouette, "silhouette", low=0.0, high=1.0)
     m = _check_mask(mask, "mask", sizes, silhouette, "silhouette")
     check_reduction(reduction)
     intersection = (silhouette * m).flatten(1).sum(-1)

@@ -6,7 +6,7 @@ from typing import NamedTuple
 
 import torch
 
-from ttp.geometry import check_tensor
+from ttp.geometry import check_tensor, check_values
 
 __all__ = ["SimilarityAlignment", "aligned_vertex_error", "similarity_align"]
 
@@ -77,6 +77,8 @@ def _check_pair(
 ) -> dict[str, int]:
     sizes = check_tensor(source, names[0], ("B", "N", 3))
     check_tensor(target, names[1], ("B", "N", 3), sizes=sizes)
+    check_values(source, names[0])  # a NaN would fail deep inside the SVD
+    check_values(target, names[1])
     if target.dtype != source.dtype:
         raise TypeError(
             f"{names[1]}: expected dtype {source.dtype} like {names[0]}, got {target.dtype}"

@@ -34,6 +34,7 @@ def _check_points(
 ) -> dict[str, int]:
     sizes = check_tensor(points, "points", ("B", "N", 2))
     check_tensor(target, "target", ("B", "N", 2), sizes=sizes)
+    check_values(points, "points")  # a NaN prediction would count as simply wrong
     if not isinstance(visibility, torch.Tensor):
         raise TypeError(f"visibility: expected a torch.Tensor, got {type(visibility).__name__}")
     if visibility.dtype != torch.bool and not visibility.is_floating_point():
@@ -45,6 +46,8 @@ def _check_points(
             f"visibility: expected shape (B, N) with B={sizes['B']}, N={sizes['N']}, "
             f"got {tuple(visibility.shape)}"
         )
+    if visibility.is_floating_point():
+        check_values(visibility, "visibility", low=0.0, high=1.0)
     return sizes
 
 

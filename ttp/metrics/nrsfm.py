@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry import ShapeError, check_tensor
+from ttp.geometry import ShapeError, check_tensor, check_values
 
 __all__ = ["nrsfm_error", "stack_frames", "unstack_frames"]
 
@@ -121,6 +121,8 @@ def nrsfm_error(shapes: torch.Tensor, ground_truth: torch.Tensor) -> torch.Tenso
     """
     sizes = check_tensor(shapes, "shapes", ("F", "P", 3))
     check_tensor(ground_truth, "ground_truth", ("F", "P", 3), sizes=sizes)
+    check_values(shapes, "shapes")  # a NaN would fail deep inside the SVD
+    check_values(ground_truth, "ground_truth")
     if shapes.dtype != ground_truth.dtype:
         raise TypeError(
             f"ground_truth: expected dtype {shapes.dtype} like shapes, got {ground_truth.dtype}"

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from ttp.geometry import check_tensor, geodesic_distance
+from ttp.geometry import check_tensor, check_values, geodesic_distance
 
 __all__ = ["rotation_error"]
 
@@ -51,6 +51,8 @@ def rotation_error(
     """
     sizes = check_tensor(rotation, "rotation", ("B", 3, 3))
     check_tensor(target, "target", ("B", 3, 3), sizes=sizes)
+    check_values(rotation, "rotation")
+    check_values(target, "target")
     if target.dtype != rotation.dtype:
         raise TypeError(
             f"target: expected dtype {rotation.dtype} like rotation, got {target.dtype}"

@@ -175,6 +175,8 @@ def solvable(data: Correspondences) -> tuple[Correspondences, torch.Tensor]:
         return x.abs().amax() <= bound
 
     valid = within(points2d, True) & within(visibility, True)
+    if visibility.numel():  # negative weights make the normal equations indefinite
+        valid = valid & (visibility.amin(-1) >= 0)
     valid = valid & within(template, template.ndim == 3) & within(basis, basis.ndim == 4)
     valid = valid & within(gamma, gamma.ndim == 1)
     if bool(valid.all()):

@@ -1,0 +1,76 @@
+"""A NaN or Inf reaching a loss or a metric is an error naming the argument, not a silent
+NaN, a wrong finite value or a raw error from inside torch's SVD; weights and masks outside
+[0, 1] too. (Found by scripts/bad_input_sweep.py.)"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ttp.geometry import random_rotation
+from ttp.losses import (
+    ARAPLoss,
+    camera_flip_loss,
+    cycle_loss,
+    deformation_loss,
+    mask_loss,
+    soft_iou_loss,
+    visibility_loss,
+)
+from ttp.metrics import aligned_vertex_error, keypoint_pck, nrsfm_error, rotation_error
+
+g = torch.Generator().manual_seed(0)
+B, N = 2, 12
+R = random_rotation(B, generator=g)
+P = torch.rand(B, N, 2, generator=g)
+X = torch.randn(B, N, 3, generator=g)
+SIL = torch.rand(B, 8, 8, generator=g)
+V = torch.rand(B, N, generator=g)
+
+
+def _nan(x: torch.Tensor) -> torch.Tensor:
+    x = x.clone()
+    x.view(-1)[1] = float("nan")
+    return x
+
+
+def _arap(verts):
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    template = torch.as_tensor(sphere.vertices, dtype=torch.float32)
+    loss = ARAPLoss(template, torch.as_tensor(sphere.faces))
+    return loss(verts)
+
+
+CASES = [
+    ("mask_loss silhouette", lambda: mask_loss(_nan(SIL), SIL), "silhouette"),
+    ("mask_loss mask", lambda: mask_loss(SIL, _nan(SIL)), "mask"),
+    ("mask_loss 255 mask", lambda: mask_loss(SIL, 255 * SIL), "mask"),
+    ("soft_iou_loss silhouette", lambda: soft_iou_loss(_nan(SIL), SIL), "silhouette"),
+    ("cycle_loss points", lambda: cycle_loss(_nan(P), P), "points"),
+    ("cycle_loss projected", lambda: cycle_loss(P, _nan(P)), "projected"),
+    ("cycle_loss visibility", lambda: cycle_loss(P, P, V + 1), "visibility"),
+    ("visibility_loss visibility", lambda: visibility_loss(_nan(V), V), "visibility"),
+    ("visibility_loss target", lambda: visibility_loss(V, V - 2), "target"),
+    ("deformation_loss", lambda: deformation_loss(_nan(X), X[0]), "verts"),
+    ("camera_flip_loss", lambda: camera_flip_loss(_nan(R), R), "rotation_flipped"),
+    ("ARAPLoss", lambda: _arap(_nan(_arap_verts())), "verts"),
+    ("rotation_error", lambda: rotation_error(_nan(R), R), "rotation"),
+    ("aligned_vertex_error", lambda: aligned_vertex_error(_nan(X), X), "verts"),
+    ("nrsfm_error", lambda: nrsfm_error(X, _nan(X)), "ground_truth"),
+    ("keypoint_pck", lambda: keypoint_pck(_nan(P), P, V > 0, torch.ones(B)), "points"),
+]
+
+
+def _arap_verts() -> torch.Tensor:
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    return torch.as_tensor(sphere.vertices, dtype=torch.float32).expand(B, -1, -1) * 1.1
+
+
+@pytest.mark.parametrize(("label", "call", "name"), CASES, ids=[c[0] for c in CASES])
+def test_bad_values_are_named(label, call, name):
+    with pytest.raises(ValueError, match=rf"^{name}: expected"):
+        call()
