@@ -25,6 +25,7 @@ so an older checkout can be measured with ``PYTHONPATH=that/checkout``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -62,6 +63,7 @@ def _floating(out: object) -> list[torch.Tensor]:
 # "faces" integer indices, "option" a non-tensor option
 
 
+@functools.cache  # built once: the cases clone what they spoil
 def _entries() -> dict[str, tuple[Callable, dict, dict]]:
     from ttp import geometry as G
     from ttp import losses as L

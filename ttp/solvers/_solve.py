@@ -174,24 +174,23 @@ def solvable(data: Correspondences) -> tuple[Correspondences, torch.Tensor]:
             return x.abs().amax(dim=tuple(range(1, x.ndim))) <= bound
         return x.abs().amax() <= bound
 
-    valid = within(points2d, True) & within(visibility, True)
+    template_ok = within(template, template.ndim == 3)  # () shared, (B,) batched
+    basis_ok = within(basis, basis.ndim == 4)
+    gamma_ok = within(gamma, gamma.ndim == 1)
+    valid = within(points2d, True) & within(visibility, True) & template_ok & basis_ok & gamma_ok
     if visibility.numel():  # negative weights make the normal equations indefinite
         valid = valid & (visibility.amin(-1) >= 0)
-    valid = valid & within(template, template.ndim == 3) & within(basis, basis.ndim == 4)
-    valid = valid & within(gamma, gamma.ndim == 1)
     if bool(valid.all()):
         return data, valid
     zero = points2d.new_zeros(())
-    template = torch.where(
-        within(template, template.ndim == 3).reshape(-1, *[1] * 2), template, zero
-    )
-    basis = torch.where(within(basis, basis.ndim == 4).reshape(-1, *[1] * 3), basis, zero)
+    template = torch.where(template_ok.reshape(-1, 1, 1), template, zero)
+    basis = torch.where(basis_ok.reshape(-1, 1, 1, 1), basis, zero)
     replaced = Correspondences(
         torch.where(valid[:, None, None], points2d, zero),
         torch.where(valid[:, None], visibility, zero),
         template.reshape(data.template.shape),
         basis.reshape(data.basis.shape),
-        torch.where(within(gamma, gamma.ndim == 1), gamma, zero),
+        torch.where(gamma_ok, gamma, zero),
     )
     return replaced, valid
 

@@ -84,12 +84,8 @@ def solve_from_keypoints(
         matrix = torch.nn.functional.one_hot(keypoints, n).to(points2d.dtype)
     template = template.to(points2d.dtype)
     sparse_template = matrix @ template
-    if basis is None:
-        sparse = (
-            solver(points2d, sparse_template, visibility)
-            if isinstance(solver, PoseSolver)
-            else solver(points2d, sparse_template, None, visibility)
-        )
+    if basis is None:  # both solvers take visibility by name
+        sparse = solver(points2d, sparse_template, visibility=visibility)
     else:
         basis = basis.to(points2d.dtype)
         sparse = solver(points2d, sparse_template, matrix @ basis, visibility)
