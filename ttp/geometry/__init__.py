@@ -35,6 +35,7 @@ from .mesh import (
     vertex_adjacency,
     vertex_normals,
 )
+from .procrustes import affine_to_weak_perspective, nearest_rotation
 from .so3 import (
     geodesic_distance,
     random_rotation,
@@ -60,6 +61,7 @@ __all__ = [
     "LoopSubdivision",
     "ShapeError",
     "WeakPerspectiveCamera",
+    "affine_to_weak_perspective",
     "as_dtype_of",
     "axis_angle_to_matrix",
     "axis_angle_to_quaternion",
@@ -79,6 +81,7 @@ __all__ = [
     "matrix_to_quaternion",
     "matrix_to_rotation_6d",
     "mesh_edges",
+    "nearest_rotation",
     "normalize_verts",
     "quaternion_to_axis_angle",
     "quaternion_to_matrix",

@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ttp.geometry import nearest_rotation
 from ttp.geometry.validation import check_tensor, check_values
 
 from ._common import check_reduction, reduce_loss, safe_sqrt
@@ -170,12 +171,8 @@ class ARAPLoss(nn.Module):
         outer = weighted[None, :, :, None] * edges[:, :, None, :]  # (B, E, 3, 3)
         covariance = verts.new_zeros(verts.shape[0], self.num_verts, 3, 3)
         covariance.index_add_(1, i, outer)
-        u, _, vh = torch.linalg.svd(covariance)
-        v = vh.transpose(-1, -2)
-        sign = torch.linalg.det(v @ u.transpose(-1, -2))
-        fix = torch.ones_like(u[..., 0])  # (B, N, 3)
-        fix[..., 2] = torch.where(sign < 0, -1.0, 1.0)
-        return (v * fix[..., None, :]) @ u.transpose(-1, -2)
+        # S_i = U D V^T gives R_i = V U^T (Sorkine & Alexa): the nearest rotation's transpose
+        return nearest_rotation(covariance).transpose(-1, -2)
 
     def forward(self, verts: torch.Tensor, *, reduction: str = "mean") -> torch.Tensor:
         r"""The ARAP energies of a batch of deformed meshes.

@@ -6,52 +6,9 @@ from typing import NamedTuple
 
 import torch
 
-from ttp.geometry import check_tensor, check_values
+from ttp.geometry import check_tensor, check_values, nearest_rotation
 
 __all__ = ["SimilarityAlignment", "aligned_vertex_error", "similarity_align"]
-
-
-class _SpecialProcrustes(torch.autograd.Function):
-    r"""The rotation closest to a 3x3 matrix, with a backward that stays finite when singular.
-
-    For :math:`M = U D V^\top` and :math:`S = \operatorname{diag}(1, 1, \det U V^\top)`,
-    :math:`R = U S V^\top`. With :math:`d' = D S` (signed singular values),
-    :math:`B = V^\top R^\top G V` for the upstream gradient :math:`G` and
-    :math:`K_{ij} = (B_{ij} - B_{ji}) / (d'_i + d'_j)` (zero on the diagonal), the gradient is
-    :math:`R V K V^\top`. Where :math:`d'_i + d'_j \le \varepsilon\, d'_1` the rotation is not
-    unique in that plane (a rank-deficient or zero :math:`M`, e.g. all points equal) and
-    :math:`K_{ij}` is taken as 0, so the gradient is finite.
-
-    ``forward`` returns ``(R, V, d')``; only ``R`` is differentiable.
-    """
-
-    generate_vmap_rule = True
-
-    @staticmethod
-    def forward(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        u, d, vh = torch.linalg.svd(matrix)
-        sign = torch.where(torch.linalg.det(u @ vh) < 0, -1.0, 1.0).to(d.dtype)  # (...,)
-        s = torch.cat([torch.ones_like(d[..., :2]), sign[..., None]], dim=-1)  # (..., 3)
-        rotation = (u * s[..., None, :]) @ vh
-        return rotation, vh.transpose(-1, -2), d * s
-
-    @staticmethod
-    def setup_context(ctx, inputs, output) -> None:
-        rotation, v, signed = output
-        ctx.mark_non_differentiable(v, signed)
-        ctx.save_for_backward(rotation, v, signed)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad: torch.Tensor, _v: torch.Tensor, _d: torch.Tensor) -> torch.Tensor:
-        rotation, v, signed = ctx.saved_tensors
-        b = v.transpose(-1, -2) @ rotation.transpose(-1, -2) @ grad @ v
-        denominator = signed[..., :, None] + signed[..., None, :]  # (..., 3, 3)
-        floor = torch.finfo(signed.dtype).eps * signed[..., :1, None].abs()
-        singular = denominator <= floor
-        safe = torch.where(singular, torch.ones_like(denominator), denominator)
-        k = torch.where(singular, torch.zeros_like(b), (b - b.transpose(-1, -2)) / safe)
-        return rotation @ v @ k @ v.transpose(-1, -2)
 
 
 class SimilarityAlignment(NamedTuple):
@@ -99,7 +56,7 @@ def _similarity(source: torch.Tensor, target: torch.Tensor, w: torch.Tensor) -> 
     size_x = torch.einsum("bn,bnd->b", p, source * source)  # (B,) mean squared norm
     flat = var_x <= (8.0 * eps) ** 2 * size_x
     cross = torch.einsum("bn,bni,bnj->bij", p, yc, xc)  # (B, 3, 3)
-    rotation = _SpecialProcrustes.apply(cross)[0]  # (B, 3, 3)
+    rotation = nearest_rotation(cross)  # (B, 3, 3)
     trace = (rotation * cross).sum(dim=(1, 2))  # (B,) tr(D S) = tr(R^T Sigma)
     safe_var = torch.where(flat, torch.ones_like(var_x), var_x)
     scale = torch.where(flat, torch.ones_like(var_x), trace / safe_var)  # (B,)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry import ShapeError, check_tensor, check_values
+from ttp.geometry import ShapeError, check_tensor, check_values, nearest_rotation
 
 __all__ = ["nrsfm_error", "stack_frames", "unstack_frames"]
 
@@ -134,6 +134,5 @@ def nrsfm_error(shapes: torch.Tensor, ground_truth: torch.Tensor) -> torch.Tenso
     x, y = x / s, y / s
     # min_Q sum ||x Q - y||^2 over rows (Q = Q*^T acting on rows): Q = U V^T of x^T y = U S V^T
     cross = torch.einsum("fpi,fpj->ij", x, y)  # (3, 3)
-    u, _, vh = torch.linalg.svd(cross)
-    aligned = x @ (u @ vh)  # (F, P, 3)
+    aligned = x @ nearest_rotation(cross, allow_reflection=True)  # (F, P, 3)
     return (aligned - y).norm(dim=-1).mean()

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ttp.geometry import affine_to_weak_perspective
 from ttp.geometry.validation import ShapeError, check_choice, check_tensor
 from ttp.solvers import PoseDeformSolver, SolverOutput
 
@@ -316,14 +317,6 @@ def _metric_upgrade(
     return [Q for loss, Q in found if loss <= 1.01 * best + floor]
 
 
-def _rotations_from_rows(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(F, 3, 3) rotations and (F,) scales nearest to (F, 2, 3) scaled camera rows."""
-    U, S, Vh = torch.linalg.svd(rows)
-    xy = U @ Vh[:, :2]
-    rotation = torch.cat([xy, torch.linalg.cross(xy[:, 0], xy[:, 1], dim=-1)[:, None]], 1)
-    return rotation, S.mean(-1)
-
-
 def _rigid_shape(
     points2d: torch.Tensor,
     visibility: torch.Tensor,
@@ -351,7 +344,7 @@ def _rigid_from_rows(
 ) -> RigidFactorization:
     """The rigid fit for (F, 2, 3) upgraded camera rows: nearest scaled rotations, each
     image's sign of the rows chosen for the smaller error, least-squares shape, normalised."""
-    rotation, scale = _rotations_from_rows(rows)
+    rotation, scale = affine_to_weak_perspective(rows)
     flip = torch.tensor([-1.0, -1.0, 1.0], dtype=u.dtype, device=u.device)[:, None]
     for _ in range(10):
         rows = scale[:, None, None] * rotation[:, :2]

@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import torch
 
-from ttp.geometry import so3_exp
+from ttp.geometry import affine_to_weak_perspective, so3_exp
 
 from ._inputs import Correspondences
 
@@ -317,10 +317,7 @@ def closed_form_pose(
     ridge = torch.finfo(w.dtype).eps * cov.diagonal(dim1=-2, dim2=-1).sum(-1) + 1e-30
     A = torch.linalg.solve(cov + ridge[:, None, None] * eye, cross.transpose(-1, -2))
     A = A.transpose(-1, -2)  # (B, 2, 3)
-    U, S, Vh = torch.linalg.svd(A, full_matrices=False)
-    rows = U @ Vh
-    r3 = torch.linalg.cross(rows[:, 0], rows[:, 1], dim=-1)
-    rotation = torch.cat((rows, r3[:, None]), dim=1)
-    scale = S.mean(-1).clamp(min=torch.finfo(w.dtype).eps)
+    rotation, scale = affine_to_weak_perspective(A)
+    scale = scale.clamp(min=torch.finfo(w.dtype).eps)
     translation = mean2 - scale[:, None] * (rotation[:, :2] @ mean3[..., None]).squeeze(-1)
     return rotation, translation, scale
