@@ -32,6 +32,7 @@ from ttp.losses import (
     camera_flip_loss,
     equivariance_loss,
     pixel_matrix_to_ndc,
+    random_affine_matrices,
     random_affine_ndc,
     warp_affine_ndc,
 )
@@ -146,20 +147,37 @@ def test_warp_affine_ndc_errors():
 
 
 @pytest.mark.parametrize("size", [(32, 32), (24, 40)])
-def test_random_affine_matches_kornia_warp(size, dtype):
-    """The warped images are kornia's, and warp_affine_ndc with the NDC matrix redoes them."""
+def test_warp_affine_ndc_redoes_kornias_random_affine(size, dtype):
+    """kornia's RandomAffine images are warp_affine_ndc's with kornia's matrix in NDC."""
     height, width = size
     g = torch.Generator().manual_seed(1)
     images = torch.rand(3, 2, height, width, generator=g, dtype=torch.float64).to(dtype)
+    aug = RandomAffine(40.0, translate=(0.15, 0.15), scale=(0.7, 1.2), p=1.0)
+    torch.manual_seed(5)
+    warped = aug(images)
+    matrix = pixel_matrix_to_ndc(aug.transform_matrix.to(dtype), height, width)
+    tol = {"atol": 1e-5, "rtol": 1e-5} if dtype == torch.float32 else {}
+    torch.testing.assert_close(warp_affine_ndc(images, matrix), warped, **tol)
+
+
+def test_random_affine_ndc_is_its_matrices_warped(dtype):
+    images = torch.rand(3, 2, 20, 28, generator=torch.Generator().manual_seed(1)).to(dtype)
     out = random_affine_ndc(images, generator=torch.Generator().manual_seed(5))
     assert isinstance(out, AffineWarp)
     assert out.images.shape == images.shape and out.images.dtype == dtype
-    assert out.matrix.shape == (3, 3, 3) and out.matrix.dtype == dtype
-    tol = {"atol": 1e-5, "rtol": 1e-5} if dtype == torch.float32 else {}
-    torch.testing.assert_close(warp_affine_ndc(images, out.matrix), out.images, **tol)
+    matrix = random_affine_matrices(
+        3, 20, 28, generator=torch.Generator().manual_seed(5), dtype=dtype
+    )
+    assert torch.equal(out.matrix, matrix)
+    assert torch.equal(out.images, warp_affine_ndc(images, matrix))
     torch.testing.assert_close(
         out.matrix[:, 2], torch.tensor([0.0, 0.0, 1.0], dtype=dtype).expand(3, 3)
     )
+
+
+def test_random_affine_matrices_zero_ranges_give_the_identity():
+    identity = random_affine_matrices(2, 16, 16, scale=(1.0, 1.0), degrees=0.0, translate=0.0)
+    torch.testing.assert_close(identity, torch.eye(3).expand(2, 3, 3))
 
 
 @pytest.mark.parametrize("size", [(64, 64), (48, 80)])

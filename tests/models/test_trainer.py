@@ -17,7 +17,7 @@ import torch
 from model_builders import keypoint_matrix, tiny_dataset, tiny_model
 
 from ttp._io import atomic_save
-from ttp.losses import warp_affine_ndc
+from ttp.losses import random_affine_matrices
 from ttp.metrics import aligned_vertex_error, rotation_error
 from ttp.models._runtime import rng_state, seed_everything, set_rng_state
 from ttp.models.evaluation import METRICS, evaluate, per_image_metrics, summarize
@@ -26,7 +26,6 @@ from ttp.models.objective import (
     LossWeights,
     TrainingObjective,
     _flip_keypoints,
-    random_affine_matrices,
 )
 from ttp.models.trainer import TrainConfig, Trainer
 from ttp.solvers import PoseDeformSolver
@@ -120,27 +119,6 @@ def test_distance_field_is_repeatable(data) -> None:
     mask = data.batch(list(range(8)))["mask"]
     field = silhouette_distance_field(mask)
     assert all(torch.equal(field, silhouette_distance_field(mask)) for _ in range(3))
-
-
-def test_random_affine_matrices_move_content_as_warp_affine_ndc() -> None:
-    A = random_affine_matrices(3, 16, 16, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(A[:, 2], torch.tensor([[0.0, 0.0, 1.0]] * 3))
-    det = torch.linalg.det(A[:, :2, :2])
-    assert ((det > 0.7**2 - 1e-6) & (det < 1.2**2 + 1e-6)).all()
-    identity = random_affine_matrices(
-        2, 16, 16, warps=EquivarianceWarps(scale=(1.0, 1.0), degrees=0.0, translate=0.0)
-    )
-    torch.testing.assert_close(identity, torch.eye(3).expand(2, 3, 3))
-    # a bright blob: its centre of mass moves by A
-    y, x = torch.meshgrid(torch.linspace(-1, 1, 64), torch.linspace(-1, 1, 64), indexing="ij")
-    blob = torch.exp(-((x - 0.2) ** 2 + (y + 0.1) ** 2) / 0.01)[None, None].expand(3, 1, 64, 64)
-    small = EquivarianceWarps(scale=(0.9, 1.1), degrees=30.0, translate=0.05)
-    A = random_affine_matrices(3, 64, 64, warps=small, generator=torch.Generator().manual_seed(1))
-    warped = warp_affine_ndc(blob, A)[:, 0]
-    centre = torch.stack(((warped * x).sum((1, 2)), (warped * y).sum((1, 2))), -1)
-    centre = centre / warped.sum((1, 2))[:, None]
-    expected = A[:, :2, :2] @ torch.tensor([0.2, -0.1]) + A[:, :2, 2]
-    torch.testing.assert_close(centre, expected, atol=0.02, rtol=0)
 
 
 def test_flip_keypoints() -> None:

@@ -11,8 +11,9 @@ so the losses work with any rasteriser. Image coordinates are NDC (:doc:`/conven
   :func:`chamfer_coverage_loss`, :func:`mask_loss`, :func:`soft_iou_loss`;
 - correspondences: :func:`cycle_loss`, :func:`visibility_loss`,
   :func:`keypoint_reprojection_loss`;
-- equivariance: :func:`random_affine_ndc` (with :class:`AffineWarp`, :func:`warp_affine_ndc`,
-  :func:`pixel_matrix_to_ndc`), :func:`equivariance_loss`, :func:`camera_flip_loss`;
+- equivariance: :func:`random_affine_ndc` (with :func:`random_affine_matrices`,
+  :class:`AffineWarp`, :func:`warp_affine_ndc`, :func:`pixel_matrix_to_ndc`),
+  :func:`equivariance_loss`, :func:`camera_flip_loss`;
 - shape: :class:`ARAPLoss`, :func:`deformation_loss`;
 - camera: :func:`camera_loss` (supervision by ground-truth cameras, for oracle runs);
 - texture: :func:`texture_l1_loss`, :func:`texture_ssim_loss`, :func:`perceptual_loss`.
@@ -35,6 +36,7 @@ from .equivariance import (
     camera_flip_loss,
     equivariance_loss,
     pixel_matrix_to_ndc,
+    random_affine_matrices,
     random_affine_ndc,
     warp_affine_ndc,
 )
@@ -62,6 +64,7 @@ __all__ = [
     "mask_loss",
     "perceptual_loss",
     "pixel_matrix_to_ndc",
+    "random_affine_matrices",
     "random_affine_ndc",
     "silhouette_distance_field",
     "soft_iou_loss",

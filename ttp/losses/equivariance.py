@@ -25,6 +25,7 @@ __all__ = [
     "camera_flip_loss",
     "equivariance_loss",
     "pixel_matrix_to_ndc",
+    "random_affine_matrices",
     "random_affine_ndc",
     "warp_affine_ndc",
 ]
@@ -139,6 +140,80 @@ def warp_affine_ndc(
     return F.grid_sample(images, grid, mode=mode, padding_mode=padding_mode, align_corners=False)
 
 
+def _check_ranges(scale: tuple[float, float], degrees: float, translate: float) -> None:
+    if not (len(scale) == 2 and 0 < scale[0] <= scale[1]):
+        raise ValueError(f"scale: expected (low, high) with 0 < low <= high, got {scale!r}")
+    if not degrees >= 0:
+        raise ValueError(f"degrees: expected a non-negative angle, got {degrees!r}")
+    if not 0 <= translate <= 1:
+        raise ValueError(f"translate: expected a fraction in [0, 1], got {translate!r}")
+
+
+def random_affine_matrices(
+    batch: int,
+    height: int,
+    width: int,
+    *,
+    scale: tuple[float, float] = (0.7, 1.2),
+    degrees: float = 40.0,
+    translate: float = 0.15,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    r"""Random affine image transforms about the image centre, in NDC.
+
+    The distribution of ``kornia.augmentation.RandomAffine`` (and torchvision's): an
+    isotropic scale uniform in ``scale``, a rotation uniform in ``[-degrees, degrees]``, and a
+    shift uniform in ``[-translate W, translate W]`` by ``[-translate H, translate H]`` pixels
+    (a fraction of the image size, so 0.15 moves the content by up to 0.3 NDC units),
+    composed about the image centre in pixel coordinates and expressed in NDC
+    (:func:`pixel_matrix_to_ndc`). The draws come from ``generator`` only, on the CPU in
+    float64, so a batch drawn once can be split between processes and the same seed gives
+    the same transforms on every device.
+
+    Args:
+        batch: the number of transforms B.
+        height: H, the image height.
+        width: W, the image width.
+        scale: the range of the scale factor.
+        degrees: the largest rotation, in degrees.
+        translate: the largest shift, as a fraction of the image width and height.
+        generator: a CPU random generator; None uses torch's global one.
+        dtype: the dtype of the result.
+        device: the device of the result.
+
+    Returns:
+        (B, 3, 3) NDC transforms (use with :func:`warp_affine_ndc` and
+        :func:`equivariance_loss`).
+
+    Raises:
+        ValueError: a range that is not ``0 < low <= high``, a negative ``degrees``, or a
+            ``translate`` outside [0, 1].
+
+    Example:
+        >>> A = random_affine_matrices(4, 16, 16, generator=torch.Generator().manual_seed(0))
+        >>> A.shape, bool((A[:, 2] == torch.tensor([0.0, 0.0, 1.0])).all())
+        (torch.Size([4, 3, 3]), True)
+    """
+    _check_ranges(scale, degrees, translate)
+    u = torch.rand(batch, 4, generator=generator, dtype=torch.float64)
+    low, high = scale
+    factor = low + (high - low) * u[:, 0]
+    angle = torch.deg2rad(degrees * (2 * u[:, 1] - 1))
+    shift_x = translate * width * (2 * u[:, 2] - 1)
+    shift_y = translate * height * (2 * u[:, 3] - 1)
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    cos, sin = factor * torch.cos(angle), factor * torch.sin(angle)
+    pixel = torch.zeros(batch, 3, 3, dtype=torch.float64)
+    pixel[:, 0, 0], pixel[:, 0, 1] = cos, -sin
+    pixel[:, 1, 0], pixel[:, 1, 1] = sin, cos
+    pixel[:, 0, 2] = cx + shift_x - (cos * cx - sin * cy)
+    pixel[:, 1, 2] = cy + shift_y - (sin * cx + cos * cy)
+    pixel[:, 2, 2] = 1.0
+    return pixel_matrix_to_ndc(pixel, height, width).to(dtype=dtype, device=device)
+
+
 def random_affine_ndc(
     images: torch.Tensor,
     *,
@@ -150,25 +225,19 @@ def random_affine_ndc(
 ) -> AffineWarp:
     r"""Warp each image by a random affine transform; return the warped images and the matrix.
 
-    The transforms are sampled and applied by ``kornia.augmentation.RandomAffine`` (``p=1``,
-    bilinear, ``align_corners=False``), about the image centre: an isotropic scale uniform in
-    ``scale``, a rotation uniform in ``[-degrees, degrees]``, and a shift uniform in
-    ``[-translate W, translate W]`` by ``[-translate H, translate H]`` pixels (kornia's and
-    torchvision's meaning of ``translate``: a fraction of the image size, so 0.15 moves the
-    content by up to 0.3 NDC units). kornia's pixel matrix is returned in NDC
-    (:func:`pixel_matrix_to_ndc`): the content at NDC point :math:`x` of ``images`` is at
-    :math:`A x` in the warped images, so points regressed on the warped images should be
-    the points of the originals mapped by :math:`A` (:func:`equivariance_loss`).
+    The transforms are drawn by :func:`random_affine_matrices` (``kornia.augmentation.
+    RandomAffine``'s distribution) and applied by :func:`warp_affine_ndc` (bilinear,
+    ``align_corners=False``): the content at NDC point :math:`x` of ``images`` is at
+    :math:`A x` in the warped images, so points regressed on the warped images should be the
+    points of the originals mapped by :math:`A` (:func:`equivariance_loss`).
 
     Args:
         images: (B, C, H, W) images.
         scale: the range of the scale factor.
         degrees: the largest rotation, in degrees.
         translate: the largest shift, as a fraction of the image width and height.
-        generator: a random generator for reproducible draws; None draws from torch's global
-            generator. kornia samples on the CPU from the global generator; with a
-            generator the draw runs under a seed taken from it, with the global state saved
-            and restored around it.
+        generator: a CPU random generator for reproducible draws; None draws from torch's
+            global generator.
         padding_mode: ``"zeros"``, ``"border"`` or ``"reflection"``, for the pixels that come
             from outside the input.
 
@@ -182,43 +251,28 @@ def random_affine_ndc(
 
     Example:
         >>> images = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(1))
-        >>> g = torch.Generator().manual_seed(0)
-        >>> out = random_affine_ndc(images, generator=g)
+        >>> out = random_affine_ndc(images, generator=torch.Generator().manual_seed(0))
         >>> out.images.shape, out.matrix.shape
         (torch.Size([2, 3, 16, 16]), torch.Size([2, 3, 3]))
         >>> again = random_affine_ndc(images, generator=torch.Generator().manual_seed(0))
         >>> torch.equal(out.matrix, again.matrix)
         True
     """
-    from kornia.augmentation import RandomAffine
-
     check_tensor(images, "images", ("B", "C", "H", "W"))
-    height, width = images.shape[-2:]
-    if not (len(scale) == 2 and 0 < scale[0] <= scale[1]):
-        raise ValueError(f"scale: expected (low, high) with 0 < low <= high, got {scale!r}")
-    if not degrees >= 0:
-        raise ValueError(f"degrees: expected a non-negative angle, got {degrees!r}")
-    if not 0 <= translate <= 1:
-        raise ValueError(f"translate: expected a fraction in [0, 1], got {translate!r}")
     check_choice(padding_mode, "padding_mode", _PADDING)
-    augment = RandomAffine(
-        degrees=float(degrees),
-        translate=(float(translate), float(translate)),
-        scale=(float(scale[0]), float(scale[1])),
-        resample="bilinear",
-        padding_mode=padding_mode,
-        align_corners=False,
-        p=1.0,
+    batch, _, height, width = images.shape
+    matrix = random_affine_matrices(
+        batch,
+        height,
+        width,
+        scale=scale,
+        degrees=degrees,
+        translate=translate,
+        generator=generator,
+        dtype=images.dtype,
+        device=images.device,
     )
-    if generator is None:
-        warped = augment(images)
-    else:
-        seed = int(torch.randint(2**62, (1,), generator=generator, device=generator.device))
-        with torch.random.fork_rng(devices=[]):
-            torch.default_generator.manual_seed(seed)
-            warped = augment(images)
-    pixel = augment.transform_matrix.to(dtype=images.dtype, device=images.device)
-    return AffineWarp(warped, pixel_matrix_to_ndc(pixel, height, width))
+    return AffineWarp(warp_affine_ndc(images, matrix, padding_mode=padding_mode), matrix)
 
 
 def equivariance_loss(

@@ -38,7 +38,7 @@ from .cmr import CMRBaseline
 from .encoder import ResNet18Encoder
 from .evaluation import METRICS, evaluate, per_image_metrics, summarize
 from .heads import SoftArgmaxPointHead
-from .objective import EquivarianceWarps, LossWeights, TrainingObjective, random_affine_matrices
+from .objective import EquivarianceWarps, LossWeights, TrainingObjective
 from .reconstruction import (
     MeshReconstructor,
     Reconstruction,
@@ -89,7 +89,6 @@ __all__ = [
     "fit_shape_model",
     "object_frame_shapes",
     "per_image_metrics",
-    "random_affine_matrices",
     "render_reconstruction",
     "rigid_factorization",
     "seed_everything",

@@ -87,7 +87,7 @@ from ttp.losses import (
     equivariance_loss,
     keypoint_reprojection_loss,
     mask_loss,
-    pixel_matrix_to_ndc,
+    random_affine_matrices,
     silhouette_distance_field,
     texture_l1_loss,
     texture_ssim_loss,
@@ -101,7 +101,6 @@ __all__ = [
     "EquivarianceWarps",
     "LossWeights",
     "TrainingObjective",
-    "random_affine_matrices",
 ]
 
 
@@ -173,61 +172,6 @@ class EquivarianceWarps:
         if not 0 <= self.translate <= 1:
             raise ValueError(f"translate: expected a fraction in [0, 1], got {self.translate!r}")
         object.__setattr__(self, "scale", (float(low), float(high)))
-
-
-def random_affine_matrices(
-    batch: int,
-    height: int,
-    width: int,
-    *,
-    warps: EquivarianceWarps | None = None,
-    generator: torch.Generator | None = None,
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str | None = None,
-) -> torch.Tensor:
-    r"""Random affine image transforms about the image centre, in NDC.
-
-    The distribution of ``kornia.augmentation.RandomAffine`` (and of
-    :func:`~ttp.losses.random_affine_ndc`): a scale uniform in ``warps.scale``, a rotation
-    uniform in :math:`[-d, d]` degrees, a shift uniform in :math:`[-\tau W, \tau W] \times
-    [-\tau H, \tau H]` pixels, composed about the centre in pixel coordinates and expressed in
-    NDC (:func:`~ttp.losses.pixel_matrix_to_ndc`). Unlike kornia it draws from ``generator``
-    only, on the CPU, so a batch drawn once can be split between processes.
-
-    Args:
-        batch: the number of transforms B.
-        height: H, the image height.
-        width: W, the image width.
-        warps: the ranges; None for :class:`EquivarianceWarps`'s defaults.
-        generator: a CPU random generator; None uses torch's global one.
-        dtype: the dtype of the result.
-        device: the device of the result.
-
-    Returns:
-        (B, 3, 3) NDC transforms (use with :func:`~ttp.losses.warp_affine_ndc` and
-        :func:`~ttp.losses.equivariance_loss`).
-
-    Example:
-        >>> A = random_affine_matrices(4, 16, 16, generator=torch.Generator().manual_seed(0))
-        >>> A.shape, bool((A[:, 2] == torch.tensor([0.0, 0.0, 1.0])).all())
-        (torch.Size([4, 3, 3]), True)
-    """
-    warps = EquivarianceWarps() if warps is None else warps
-    u = torch.rand(batch, 4, generator=generator, dtype=torch.float64)
-    low, high = warps.scale
-    scale = low + (high - low) * u[:, 0]
-    angle = torch.deg2rad(warps.degrees * (2 * u[:, 1] - 1))
-    shift_x = warps.translate * width * (2 * u[:, 2] - 1)
-    shift_y = warps.translate * height * (2 * u[:, 3] - 1)
-    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
-    cos, sin = scale * torch.cos(angle), scale * torch.sin(angle)
-    pixel = torch.zeros(batch, 3, 3, dtype=torch.float64)
-    pixel[:, 0, 0], pixel[:, 0, 1] = cos, -sin
-    pixel[:, 1, 0], pixel[:, 1, 1] = sin, cos
-    pixel[:, 0, 2] = cx + shift_x - (cos * cx - sin * cy)
-    pixel[:, 1, 2] = cy + shift_y - (sin * cx + cos * cy)
-    pixel[:, 2, 2] = 1.0
-    return pixel_matrix_to_ndc(pixel, height, width).to(dtype=dtype, device=device)
 
 
 def _flip_keypoints(

@@ -47,6 +47,7 @@ from torch.utils.data import DistributedSampler
 
 from ttp._io import atomic_save, atomic_write_text
 from ttp.geometry.validation import check_choice
+from ttp.losses import random_affine_matrices
 
 from ._runtime import (
     distributed_info,
@@ -55,7 +56,7 @@ from ._runtime import (
     seed_everything,
     set_rng_state,
 )
-from .objective import EquivarianceWarps, LossWeights, TrainingObjective, random_affine_matrices
+from .objective import EquivarianceWarps, LossWeights, TrainingObjective
 from .reconstruction import MeshReconstructor
 
 __all__ = ["TrainConfig", "TrainResult", "Trainer", "seed_everything"]
@@ -428,7 +429,7 @@ class Trainer:
         copies = 2 if cfg.stage_weights(step).camera_flip > 0 else 1
         generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         warps = random_affine_matrices(
-            copies * cfg.batch_size, height, width, warps=cfg.warps, generator=generator
+            copies * cfg.batch_size, height, width, **asdict(cfg.warps), generator=generator
         ).view(copies, cfg.batch_size, 3, 3)
         mine = warps[:, self.rank :: self.world_size].reshape(-1, 3, 3)
         return mine.to(dtype=self.dtype, device=self.device)
