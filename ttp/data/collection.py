@@ -37,7 +37,7 @@ import torch
 from ttp._optional import require
 from ttp.geometry import ShapeError, check_choice, check_tensor
 
-from .synthetic import _as_index, _splitmix64
+from ._common import as_index, splitmix64
 from .template import keypoint_flip_from_names
 
 __all__ = ["ImageCollection", "write_image_collection"]
@@ -70,7 +70,7 @@ def _first_file(root: Path, *names: str) -> Path | None:
 
 def _split_of(image_id: int, is_train: bool | None) -> str:
     """The documented deterministic split of an image id (see :class:`ImageCollection`)."""
-    h = _splitmix64(image_id) % 10
+    h = splitmix64(image_id) % 10
     if is_train is None:
         return "val" if h == 0 else "test" if h == 1 else "train"
     if is_train:
@@ -260,7 +260,7 @@ class ImageCollection(torch.utils.data.Dataset):
         """
         cv2 = require("cv2", "reading the images of an ImageCollection")
 
-        index = _as_index(index)
+        index = as_index(index)
         if not -len(self) <= index < len(self):
             raise IndexError(f"index: {index} out of range for {len(self)} samples")
         index %= len(self)

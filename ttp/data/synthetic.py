@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import operator
 import os
 import warnings
 from collections.abc import Sequence
@@ -40,6 +39,7 @@ from ttp.geometry import WeakPerspectiveCamera, check_choice, is_closed, so3_exp
 from ttp.render import interpolate, rasterize, vertex_visibility
 
 from . import _appearance as appearance
+from ._common import as_index, splitmix64
 from .template import CategoryTemplate, bird_template, load_template
 
 __all__ = ["SPLITS", "PoseDistribution", "SyntheticCategory", "camera_from_batch"]
@@ -129,18 +129,11 @@ def camera_from_batch(batch: dict[str, torch.Tensor]) -> WeakPerspectiveCamera:
     return WeakPerspectiveCamera(rotation, translation, scale)
 
 
-def _splitmix64(x: int) -> int:
-    x = (x + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
-    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
-    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
-    return x ^ (x >> 31)
-
-
 def _sample_seed(seed: int, split: str, index: int) -> int:
     """The generator seed of sample ``index`` of ``split``: a hash of the three, below 2**63."""
-    h = _splitmix64(seed & 0xFFFFFFFFFFFFFFFF)
-    h = _splitmix64(h ^ tuple(SPLITS).index(split))
-    h = _splitmix64(h ^ index)
+    h = splitmix64(seed & 0xFFFFFFFFFFFFFFFF)
+    h = splitmix64(h ^ tuple(SPLITS).index(split))
+    h = splitmix64(h ^ index)
     return h >> 1
 
 
@@ -292,7 +285,7 @@ class SyntheticCategory(torch.utils.data.Dataset):
         return {k: v[0] for k, v in self.batch([index]).items()}
 
     def _check_index(self, index: int) -> int:
-        index = _as_index(index)
+        index = as_index(index)
         if not -self.size <= index < self.size:
             raise IndexError(f"index: {index} out of range for {self.size} samples")
         return index % self.size
@@ -501,16 +494,6 @@ class _Chunks(torch.utils.data.Dataset):
         return self.data._render(self.chunks[k])
 
 
-def _as_index(index: object) -> int:
-    """An integer index (Python, numpy or a one-element integer tensor), or a TypeError."""
-    if isinstance(index, bool):
-        raise TypeError(f"index: expected an int, got {index!r}")
-    try:
-        return operator.index(index)
-    except TypeError:
-        raise TypeError(f"index: expected an int, got {index!r}") from None
-
-
 def _decode(encoded: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """uint8 images to float in [0, 1] and bool masks to float."""
     out = dict(encoded)
@@ -526,9 +509,7 @@ def _source_digest() -> str:
     import ttp.geometry as geometry
     import ttp.render as render
 
-    from . import template as template_module
-
-    files = [Path(__file__), Path(appearance.__file__), Path(template_module.__file__)]
+    files = sorted(Path(__file__).parent.glob("*.py"))  # this package's modules
     for package in (geometry, render):
         files += sorted(Path(package.__file__).parent.glob("*.py"))
     h = hashlib.sha1()

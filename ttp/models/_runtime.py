@@ -1,4 +1,5 @@
-"""Process-level helpers of the trainer: seeds and RNG states, atomic files, torch.distributed."""
+"""Process-level helpers of the trainer and the evaluation: loading batches, seeds and RNG
+states, torch.distributed."""
 
 from __future__ import annotations
 
@@ -12,10 +13,21 @@ import torch.distributed as dist
 __all__ = [
     "distributed_info",
     "init_distributed",
+    "load_samples",
     "rng_state",
     "seed_everything",
     "set_rng_state",
 ]
+
+
+def load_samples(dataset: object, indices: list[int]) -> dict[str, torch.Tensor]:
+    """A batch of samples: ``dataset.batch(indices)`` when it has one (the library's
+    datasets load a batch at once), else ``default_collate`` of the indexed samples."""
+    if hasattr(dataset, "batch"):
+        return dataset.batch(indices)
+    from torch.utils.data import default_collate
+
+    return default_collate([dataset[i] for i in indices])
 
 
 def seed_everything(seed: int) -> None:

@@ -18,9 +18,8 @@ from torch import nn
 
 from ttp.geometry import WeakPerspectiveCamera, matrix_to_quaternion, quaternion_to_matrix
 
-from .encoder import ResNet18Encoder
+from .encoder import ResNet18Encoder, feature_dim
 from .reconstruction import MeshReconstructor, Reconstruction, canonical_view
-from .ttp_model import _feature_dim
 
 __all__ = ["CMRBaseline"]
 
@@ -88,7 +87,7 @@ class CMRBaseline(MeshReconstructor):
         self.encoder.to(device=device, dtype=dtype)
         kw = {"device": device, "dtype": dtype}
         self.features = nn.Sequential(
-            nn.Linear(_feature_dim(self.encoder), hidden, **kw),
+            nn.Linear(feature_dim(self.encoder), hidden, **kw),
             nn.LeakyReLU(0.2),
             nn.Linear(hidden, hidden, **kw),
             nn.LeakyReLU(0.2),

@@ -9,7 +9,7 @@ from torch import nn
 
 from ttp.geometry.validation import check_tensor
 
-__all__ = ["ResNet18Encoder"]
+__all__ = ["ResNet18Encoder", "feature_dim"]
 
 
 class _BasicBlock(nn.Module):
@@ -151,3 +151,30 @@ class ResNet18Encoder(nn.Module):
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) images in [0, 1] -> (B, out_channels, output_size, output_size)."""
         return self.reduce(self.trunk_features(image)["layer4"])
+
+
+def feature_dim(encoder: nn.Module) -> int:
+    """The flattened size of an encoder's output map, ``out_channels * output_size ** 2``:
+    the input size of the heads that flatten it (TTP's linear head, CMR's).
+
+    Args:
+        encoder: a module with ``out_channels`` and ``output_size`` attributes, such as
+            :class:`ResNet18Encoder`.
+
+    Returns:
+        The number of features per image.
+
+    Raises:
+        TypeError: the encoder lacks either attribute.
+
+    Example:
+        >>> feature_dim(ResNet18Encoder(width=4))
+        4096
+    """
+    try:
+        return int(encoder.out_channels) * int(encoder.output_size) ** 2
+    except AttributeError:
+        raise TypeError(
+            "encoder: expected a module with out_channels and output_size attributes (such "
+            f"as ResNet18Encoder), got {type(encoder).__name__}"
+        ) from None

@@ -27,8 +27,8 @@ import torch
 from ttp.geometry.validation import check_tensor
 from ttp.metrics import aligned_vertex_error, keypoint_pck, mask_iou, rotation_error
 
+from ._runtime import load_samples
 from .reconstruction import MeshReconstructor
-from .trainer import _collate
 
 __all__ = ["METRICS", "evaluate", "per_image_metrics", "summarize"]
 
@@ -174,7 +174,7 @@ def per_image_metrics(
             indices = list(range(start, min(start + batch_size, len(dataset))))
             batch = {
                 k: v.to(device=device, dtype=dtype if v.is_floating_point() else None)
-                for k, v in _collate(dataset, indices).items()
+                for k, v in load_samples(dataset, indices).items()
                 if isinstance(v, torch.Tensor)
             }
             image, mask = batch["image"], batch["mask"]

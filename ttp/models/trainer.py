@@ -52,6 +52,7 @@ from ttp.losses import random_affine_matrices
 from ._runtime import (
     distributed_info,
     init_distributed,
+    load_samples,
     rng_state,
     seed_everything,
     set_rng_state,
@@ -259,15 +260,6 @@ class TrainResult:
     resumed_from: int
 
 
-def _collate(dataset: object, indices: list[int]) -> dict[str, torch.Tensor]:
-    """A batch of samples: ``dataset.batch(indices)`` when it has one, else default collate."""
-    if hasattr(dataset, "batch"):
-        return dataset.batch(indices)
-    from torch.utils.data import default_collate
-
-    return default_collate([dataset[i] for i in indices])
-
-
 def _freeze_batchnorm(module: nn.Module) -> None:
     for m in module.modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm):
@@ -437,7 +429,7 @@ class Trainer:
     def load_batch(self, step: int) -> dict[str, torch.Tensor]:
         """This process's share of global batch ``step``, on the device, floats in the model's
         dtype."""
-        batch = _collate(self.dataset, self.batch_indices(step))
+        batch = load_samples(self.dataset, self.batch_indices(step))
         out = {}
         for key, value in batch.items():
             if isinstance(value, torch.Tensor):

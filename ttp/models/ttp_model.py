@@ -22,22 +22,11 @@ from torch import nn
 from ttp.geometry.validation import check_choice
 from ttp.solvers import PoseDeformSolver
 
-from .encoder import ResNet18Encoder
+from .encoder import ResNet18Encoder, feature_dim
 from .heads import HEADS, SoftArgmaxPointHead
 from .reconstruction import MeshReconstructor, Reconstruction, canonical_view
 
 __all__ = ["TTP"]
-
-
-def _feature_dim(encoder: nn.Module) -> int:
-    """The flattened size of the encoder's output map (``ResNet18Encoder``'s attributes)."""
-    try:
-        return int(encoder.out_channels) * int(encoder.output_size) ** 2
-    except AttributeError:
-        raise TypeError(
-            "encoder: expected a module with out_channels and output_size attributes (such "
-            f"as ResNet18Encoder), got {type(encoder).__name__}"
-        ) from None
 
 
 class TTP(MeshReconstructor):
@@ -129,7 +118,7 @@ class TTP(MeshReconstructor):
                 )
             self.head = SoftArgmaxPointHead(self.encoder.width, start)
         else:
-            features = _feature_dim(self.encoder)
+            features = feature_dim(self.encoder)
             self.head = nn.Linear(features, 3 * num_verts, device=device, dtype=dtype)
             with torch.no_grad():
                 self.head.weight.mul_(0.1)
