@@ -107,6 +107,7 @@ PUBLIC = {
         "voxel_iou",
     ],
     "ttp.models": [
+        "TERMS",
         "CMRBaseline",
         "DeformableShapeModel",
         "EquivarianceWarps",
@@ -124,6 +125,7 @@ PUBLIC = {
         "TrainResult",
         "Trainer",
         "TrainingObjective",
+        "TrainingStep",
         "atomic_save",
         "atomic_save_figure",
         "atomic_write",

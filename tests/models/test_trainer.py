@@ -22,6 +22,7 @@ from ttp.metrics import aligned_vertex_error, rotation_error
 from ttp.models._runtime import rng_state, seed_everything, set_rng_state
 from ttp.models.evaluation import METRICS, evaluate, per_image_metrics, summarize
 from ttp.models.objective import (
+    TERMS,
     EquivarianceWarps,
     LossWeights,
     TrainingObjective,
@@ -149,6 +150,26 @@ def test_objective_terms_and_total(data) -> None:
     none = TrainingObjective(model, LossWeights.without_keypoints(camera_flip=0.0, texture=0.0))
     _, terms = none(batch, warps=warps[:3])
     assert {"keypoints", "camera_flip", "texture"}.isdisjoint(terms)
+
+
+def test_every_term_alone_is_the_forward_term(data) -> None:
+    """TERMS lists every weight, and each term method on one reconstruction gives the
+    forward's value: the terms can be computed and tested one at a time."""
+    assert set(TERMS) == set(LossWeights().as_dict())
+    model = tiny_model("ttp")
+    batch = data.batch([0, 1])
+    weights = LossWeights(texture_ssim=0.5, point_keypoints=1.0, camera=1.0)
+    objective = TrainingObjective(
+        model, weights, keypoint_matrix=keypoint_matrix(), keypoint_flip=KP_FLIP
+    )
+    warps = random_affine_matrices(4, 16, 16, generator=torch.Generator().manual_seed(0))
+    _, terms = objective(batch, warps=warps)
+    step = objective.reconstruct(batch, weights, warps=warps)
+    assert step.flipped and step.image.shape[0] == 2 * step.batch_size == 4
+    for name in TERMS:
+        torch.testing.assert_close(getattr(objective, f"{name}_term")(step), terms[name])
+    rigid = objective.reconstruct(batch, weights, deform=False, warps=warps)
+    assert objective.deformation_term(rigid) is None and objective.basis_arap_term(rigid) is None
 
 
 def test_objective_terms_match_the_losses(data) -> None:

@@ -38,7 +38,7 @@ from .cmr import CMRBaseline
 from .encoder import ResNet18Encoder
 from .evaluation import METRICS, evaluate, per_image_metrics, summarize
 from .heads import SoftArgmaxPointHead
-from .objective import EquivarianceWarps, LossWeights, TrainingObjective
+from .objective import TERMS, EquivarianceWarps, LossWeights, TrainingObjective, TrainingStep
 from .reconstruction import (
     MeshReconstructor,
     Reconstruction,
@@ -62,6 +62,7 @@ from .ttp_model import TTP
 
 __all__ = [
     "METRICS",
+    "TERMS",
     "TTP",
     "CMRBaseline",
     "DeformableShapeModel",
@@ -78,6 +79,7 @@ __all__ = [
     "TrainResult",
     "Trainer",
     "TrainingObjective",
+    "TrainingStep",
     "atomic_save",
     "atomic_save_figure",
     "atomic_write",

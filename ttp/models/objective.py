@@ -95,12 +95,14 @@ from ttp.losses import (
     warp_affine_ndc,
 )
 
-from .reconstruction import MeshReconstructor
+from .reconstruction import MeshReconstructor, Reconstruction, Renders
 
 __all__ = [
+    "TERMS",
     "EquivarianceWarps",
     "LossWeights",
     "TrainingObjective",
+    "TrainingStep",
 ]
 
 
@@ -205,6 +207,65 @@ def _resize(x: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(x, size=(size, size), mode="area")
 
 
+#: The terms in the order they are computed and summed (the paper's terms, then the two
+#: diagnostics of this library); each is :meth:`TrainingObjective.<name>_term`.
+TERMS = (
+    "mask",
+    "chamfer_consistency",
+    "chamfer_coverage",
+    "cycle",
+    "visibility",
+    "equivariance",
+    "camera",
+    "camera_flip",
+    "texture",
+    "texture_ssim",
+    "keypoints",
+    "point_keypoints",
+    "arap",
+    "deformation",
+    "basis_arap",
+)
+
+
+@dataclass(frozen=True)
+class TrainingStep:
+    """What the terms of one batch read: the inputs (with the flipped copies when the
+    ``camera_flip`` term is on), the reconstruction and its renders.
+
+    Attributes:
+        batch: the batch as given.
+        image: (B', 3, H, W) images, B' = 2B with the flipped copies, else B.
+        mask: (B', H, W) masks.
+        mask_render: (B', S, S) masks at the render size S.
+        field: (B', H, W) distance fields of the masks, or None (computed when needed).
+        keypoints: (B', P, 2) keypoints, or None (no keypoint term wants them).
+        keypoint_visibility: (B', P) or None.
+        batch_size: B, before the flipped copies.
+        flipped: the second half of the batch is the flipped copies.
+        size: the render size S.
+        deform: the second stage.
+        warps: the equivariance warps given, or None.
+        recon: the model's :class:`~ttp.models.Reconstruction` of ``image``.
+        renders: its :class:`~ttp.models.Renders`.
+    """
+
+    batch: dict[str, torch.Tensor]
+    image: torch.Tensor
+    mask: torch.Tensor
+    mask_render: torch.Tensor
+    field: torch.Tensor | None
+    keypoints: torch.Tensor | None
+    keypoint_visibility: torch.Tensor | None
+    batch_size: int
+    flipped: bool
+    size: int
+    deform: bool
+    warps: torch.Tensor | None
+    recon: Reconstruction
+    renders: Renders
+
+
 class TrainingObjective(nn.Module):
     r"""The weighted sum of the loss terms for one batch (see the module docstring).
 
@@ -297,120 +358,195 @@ class TrainingObjective(nn.Module):
             (a diagnostic, not a loss).
         """
         w = self.weights if weights is None else weights
-        model = self.model
+        step = self.reconstruct(batch, w, deform=deform, warps=warps)
+        terms: dict[str, torch.Tensor] = {}
+        for name in TERMS:
+            if getattr(w, name) > 0:
+                value = getattr(self, f"{name}_term")(step)
+                if value is not None:
+                    terms[name] = value
+        total = sum(getattr(w, name) * value for name, value in terms.items())
+        if not terms:
+            total = step.image.new_zeros(())
+        terms = dict(sorted(terms.items()))
+        terms["converged"] = step.recon.converged.to(step.image.dtype).mean()
+        return total, terms
+
+    def reconstruct(
+        self,
+        batch: dict[str, torch.Tensor],
+        weights: LossWeights,
+        *,
+        deform: bool = True,
+        warps: torch.Tensor | None = None,
+    ) -> TrainingStep:
+        """Check the batch, add its flipped copies (when ``camera_flip`` is on), reconstruct
+        and render it: what every term reads (arguments as in :meth:`forward`)."""
+        w, model = weights, self.model
         image, mask = batch["image"], batch["mask"]
         batch_size = image.shape[0]
         check_tensor(mask, "mask", (batch_size, image.shape[-2], image.shape[-1]))
         mask = mask.to(image.dtype)
         field = batch.get("distance_field")
-        wants_keypoints = w.keypoints > 0 or (w.point_keypoints > 0 and model.regresses_points)
-        keypoints = batch.get("keypoints") if wants_keypoints else None
-        kp_visibility = None
-        if keypoints is not None:
-            if self.keypoint_matrix is None:
-                raise ValueError("keypoint_matrix: the keypoint term needs the template's matrix")
-            kp_visibility = batch.get("keypoint_visibility")
-            if kp_visibility is not None:
-                kp_visibility = kp_visibility.to(image.dtype)
-        flip = w.camera_flip > 0
-        if flip:
+        keypoints, kp_visibility = self._keypoints(batch, w, image.dtype)
+        flipped = w.camera_flip > 0
+        if flipped:
             image = torch.cat((image, image.flip(-1)))
             mask = torch.cat((mask, mask.flip(-1)))
             if field is not None:
                 field = torch.cat((field, field.flip(-1)))
             if keypoints is not None:
-                if self.keypoint_flip is None:
-                    raise ValueError(
-                        "keypoint_flip: the flipped copies of the keypoint term need the "
-                        "keypoints' flip permutation"
-                    )
-                if kp_visibility is None:
-                    kp_visibility = keypoints.new_ones(keypoints.shape[:2])
-                kp_flipped, vis_flipped = _flip_keypoints(
-                    keypoints, kp_visibility, self.keypoint_flip
-                )
-                keypoints = torch.cat((keypoints, kp_flipped))
-                kp_visibility = torch.cat((kp_visibility, vis_flipped))
+                keypoints, kp_visibility = self._with_flipped_keypoints(keypoints, kp_visibility)
         size = image.shape[-1] if self.render_size is None else self.render_size
-
         recon = model(image, deform=deform)
         need_texture = w.texture > 0 or w.texture_ssim > 0
-        need_visible = w.visibility > 0 and model.regresses_points
         renders = model.render(
             recon,
             image,
             size=size,
             sigma=self.sigma,
             silhouette=w.mask > 0,
-            texture=need_texture or need_visible,
+            texture=need_texture or (w.visibility > 0 and model.regresses_points),
             mirrored=need_texture,
             cull_backfaces=self.cull_backfaces,
         )
         mask_r = _resize(mask[:, None], size)[:, 0]
-        terms: dict[str, torch.Tensor] = {}
-        if w.mask > 0:
-            terms["mask"] = mask_loss(renders.silhouette, mask_r)
-        points = recon.points2d
-        if w.chamfer_consistency > 0:
-            if field is None:
-                field = silhouette_distance_field(mask)
-            terms["chamfer_consistency"] = chamfer_consistency_loss(points, field.to(image.dtype))
-        if w.chamfer_coverage > 0:
-            terms["chamfer_coverage"] = chamfer_coverage_loss(
-                points, mask_r, chunk_size=self.chunk_size
+        return TrainingStep(
+            batch, image, mask, mask_r, field, keypoints, kp_visibility, batch_size, flipped,
+            size, deform, warps, recon, renders,
+        )  # fmt: skip
+
+    def _keypoints(
+        self, batch: dict[str, torch.Tensor], w: LossWeights, dtype: torch.dtype
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The batch's keypoints and visibilities when a keypoint term wants them."""
+        wanted = w.keypoints > 0 or (w.point_keypoints > 0 and self.model.regresses_points)
+        keypoints = batch.get("keypoints") if wanted else None
+        if keypoints is None:
+            return None, None
+        if self.keypoint_matrix is None:
+            raise ValueError("keypoint_matrix: the keypoint term needs the template's matrix")
+        visibility = batch.get("keypoint_visibility")
+        return keypoints.to(dtype), None if visibility is None else visibility.to(dtype)
+
+    def _with_flipped_keypoints(
+        self, keypoints: torch.Tensor, visibility: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.keypoint_flip is None:
+            raise ValueError(
+                "keypoint_flip: the flipped copies of the keypoint term need the keypoints' "
+                "flip permutation"
             )
-        if model.regresses_points and w.cycle > 0:
-            terms["cycle"] = cycle_loss(points, recon.projected.detach())
-        if need_visible:
-            terms["visibility"] = visibility_loss(recon.visibility, renders.visible.to(image.dtype))
-        if w.equivariance > 0:
-            if warps is None:
-                warps = random_affine_matrices(
-                    image.shape[0],
-                    image.shape[-2],
-                    image.shape[-1],
-                    dtype=image.dtype,
-                    device=image.device,
-                )
-            check_tensor(warps, "warps", (image.shape[0], 3, 3))
-            warped = warp_affine_ndc(image, warps.to(image.dtype), padding_mode="border")
-            points_warped = model.image_points(warped, deform=deform)
-            terms["equivariance"] = equivariance_loss(points_warped, points.detach(), warps)
-        if w.camera > 0:
-            target = _ground_truth_camera(batch)
-            if flip:
-                target = _concat_cameras(target, target.mirror())
-            terms["camera"] = camera_loss(recon.camera, target)
-        if flip:
-            rotation = recon.camera.rotation
-            terms["camera_flip"] = camera_flip_loss(rotation[batch_size:], rotation[:batch_size])
-        if need_texture:
-            image_r = _resize(image, size)
-            pairs = [(renders.texture, image_r, mask_r)]
-            pairs.append((renders.mirrored_texture, image_r.flip(-1), mask_r.flip(-1)))
-            if w.texture > 0:
-                terms["texture"] = sum(0.5 * texture_l1_loss(r, x, m) for r, x, m in pairs)
-            if w.texture_ssim > 0:
-                terms["texture_ssim"] = sum(0.5 * texture_ssim_loss(r, x, m) for r, x, m in pairs)
-        if keypoints is not None and w.keypoints > 0:
-            terms["keypoints"] = keypoint_reprojection_loss(
-                recon.projected, keypoints.to(image.dtype), self.keypoint_matrix, kp_visibility
-            )
-        if keypoints is not None and w.point_keypoints > 0 and model.regresses_points:
-            terms["point_keypoints"] = keypoint_reprojection_loss(
-                points, keypoints.to(image.dtype), self.keypoint_matrix, kp_visibility
-            )
-        learned_template = isinstance(model.template, nn.Parameter)
-        if w.arap > 0 and (deform or learned_template):
-            terms["arap"] = self.arap(recon.vertices)
-        if deform and w.deformation > 0:
-            terms["deformation"] = deformation_loss(recon.vertices, model.template)
-        basis = getattr(model, "basis", None)
-        if deform and w.basis_arap > 0 and basis is not None:
-            terms["basis_arap"] = self.arap.basis_loss(basis)
-        total = sum(getattr(w, name) * value for name, value in terms.items())
-        if not terms:
-            total = image.new_zeros(())
-        terms = dict(sorted(terms.items()))
-        terms["converged"] = recon.converged.to(image.dtype).mean()
-        return total, terms
+        if visibility is None:
+            visibility = keypoints.new_ones(keypoints.shape[:2])
+        mirrored, mirrored_visibility = _flip_keypoints(keypoints, visibility, self.keypoint_flip)
+        return torch.cat((keypoints, mirrored)), torch.cat((visibility, mirrored_visibility))
+
+    # One method per term, in the order of TERMS; each returns None where its inputs are absent.
+
+    def mask_term(self, step: TrainingStep) -> torch.Tensor:
+        """:func:`~ttp.losses.mask_loss` of the soft silhouette against the mask."""
+        return mask_loss(step.renders.silhouette, step.mask_render)
+
+    def chamfer_consistency_term(self, step: TrainingStep) -> torch.Tensor:
+        """The image points inside the mask (:func:`~ttp.losses.chamfer_consistency_loss`)."""
+        field = step.field
+        if field is None:
+            field = silhouette_distance_field(step.mask)
+        return chamfer_consistency_loss(step.recon.points2d, field.to(step.image.dtype))
+
+    def chamfer_coverage_term(self, step: TrainingStep) -> torch.Tensor:
+        """The mask covered by the image points (:func:`~ttp.losses.chamfer_coverage_loss`)."""
+        return chamfer_coverage_loss(
+            step.recon.points2d, step.mask_render, chunk_size=self.chunk_size
+        )
+
+    def cycle_term(self, step: TrainingStep) -> torch.Tensor | None:
+        """The regressed points against the detached projection (TTP only)."""
+        if not self.model.regresses_points:
+            return None
+        return cycle_loss(step.recon.points2d, step.recon.projected.detach())
+
+    def visibility_term(self, step: TrainingStep) -> torch.Tensor | None:
+        """The regressed visibilities against the z-buffer's (TTP only)."""
+        if not self.model.regresses_points:
+            return None
+        target = step.renders.visible.to(step.image.dtype)
+        return visibility_loss(step.recon.visibility, target)
+
+    def equivariance_term(self, step: TrainingStep) -> torch.Tensor:
+        """The image points of warped images against the warped (detached) image points."""
+        image, warps = step.image, step.warps
+        if warps is None:
+            warps = random_affine_matrices(
+                image.shape[0], image.shape[-2], image.shape[-1], dtype=image.dtype,
+                device=image.device,
+            )  # fmt: skip
+        check_tensor(warps, "warps", (image.shape[0], 3, 3))
+        warped = warp_affine_ndc(image, warps.to(image.dtype), padding_mode="border")
+        points_warped = self.model.image_points(warped, deform=step.deform)
+        return equivariance_loss(points_warped, step.recon.points2d.detach(), warps)
+
+    def camera_term(self, step: TrainingStep) -> torch.Tensor:
+        """The solved camera against the batch's ground-truth one (an oracle)."""
+        target = _ground_truth_camera(step.batch)
+        if step.flipped:
+            target = _concat_cameras(target, target.mirror())
+        return camera_loss(step.recon.camera, target)
+
+    def camera_flip_term(self, step: TrainingStep) -> torch.Tensor:
+        """The cameras of the flipped copies tied to the mirrored cameras of the originals."""
+        rotation, b = step.recon.camera.rotation, step.batch_size
+        return camera_flip_loss(rotation[b:], rotation[:b])
+
+    def _texture_pairs(self, step: TrainingStep) -> list[tuple[torch.Tensor, ...]]:
+        """(render, image, mask) of the texture and of the mirrored texture."""
+        image = _resize(step.image, step.size)
+        mask = step.mask_render
+        return [
+            (step.renders.texture, image, mask),
+            (step.renders.mirrored_texture, image.flip(-1), mask.flip(-1)),
+        ]
+
+    def texture_term(self, step: TrainingStep) -> torch.Tensor:
+        """L1 of the texture render and of the mirrored one, half each, on the mask."""
+        return sum(0.5 * texture_l1_loss(r, x, m) for r, x, m in self._texture_pairs(step))
+
+    def texture_ssim_term(self, step: TrainingStep) -> torch.Tensor:
+        """The SSIM version of :meth:`texture_term`."""
+        return sum(0.5 * texture_ssim_loss(r, x, m) for r, x, m in self._texture_pairs(step))
+
+    def keypoints_term(self, step: TrainingStep) -> torch.Tensor | None:
+        """The keypoints of the projected mesh against the annotations."""
+        if step.keypoints is None:
+            return None
+        return keypoint_reprojection_loss(
+            step.recon.projected, step.keypoints, self.keypoint_matrix, step.keypoint_visibility
+        )
+
+    def point_keypoints_term(self, step: TrainingStep) -> torch.Tensor | None:
+        """The keypoints of the regressed points against the annotations (TTP only)."""
+        if step.keypoints is None or not self.model.regresses_points:
+            return None
+        return keypoint_reprojection_loss(
+            step.recon.points2d, step.keypoints, self.keypoint_matrix, step.keypoint_visibility
+        )
+
+    def arap_term(self, step: TrainingStep) -> torch.Tensor | None:
+        """ARAP of the reconstruction against the initial template (while anything bends)."""
+        if not (step.deform or isinstance(self.model.template, nn.Parameter)):
+            return None
+        return self.arap(step.recon.vertices)
+
+    def deformation_term(self, step: TrainingStep) -> torch.Tensor | None:
+        """The reconstruction against the current template (second stage only)."""
+        if not step.deform:
+            return None
+        return deformation_loss(step.recon.vertices, self.model.template)
+
+    def basis_arap_term(self, step: TrainingStep) -> torch.Tensor | None:
+        """The ARAP energy of every basis mode (second stage only)."""
+        basis = getattr(self.model, "basis", None)
+        if not step.deform or basis is None:
+            return None
+        return self.arap.basis_loss(basis)
