@@ -17,6 +17,7 @@ import torch
 from model_builders import keypoint_matrix, tiny_dataset, tiny_model
 
 from ttp._io import atomic_save
+from ttp.data import flip_keypoints
 from ttp.losses import random_affine_matrices
 from ttp.metrics import aligned_vertex_error, rotation_error
 from ttp.models._runtime import rng_state, seed_everything, set_rng_state
@@ -26,7 +27,6 @@ from ttp.models.objective import (
     EquivarianceWarps,
     LossWeights,
     TrainingObjective,
-    _flip_keypoints,
 )
 from ttp.models.trainer import TrainConfig, Trainer
 from ttp.solvers import PoseDeformSolver
@@ -125,7 +125,7 @@ def test_distance_field_is_repeatable(data) -> None:
 def test_flip_keypoints() -> None:
     kp = torch.tensor([[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6], [0.7, 0.8], [0.9, 1.0]]])
     vis = torch.tensor([[1.0, 0.0, 1.0, 1.0, 0.0]])
-    flipped, fvis = _flip_keypoints(kp, vis, KP_FLIP)
+    flipped, fvis = flip_keypoints(kp, vis, KP_FLIP)
     torch.testing.assert_close(flipped[0, 0], torch.tensor([-0.3, 0.4]))
     torch.testing.assert_close(flipped[0, 3], torch.tensor([-0.9, 1.0]))
     torch.testing.assert_close(fvis, torch.tensor([[0.0, 1.0, 1.0, 0.0, 1.0]]))

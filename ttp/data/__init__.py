@@ -11,6 +11,9 @@ library layer but models).
 - :class:`ImageCollection`: images, masks, keypoints and boxes on disk in the CUB layout, cropped
   square around the box, resized, optionally flipped with the keypoint permutation;
   :func:`write_image_collection` writes samples in that layout.
+- :func:`load_cub_keypoints`: the CUB-200-2011 keypoint annotations as arrays
+  (:class:`CUBKeypoints`), with :func:`cub_split`, :func:`normalize_by_box`,
+  :func:`flip_keypoints` and a synthetic stand-in, :func:`synthetic_cub_keypoints`.
 
 Example:
     >>> from ttp.data import SyntheticCategory
@@ -20,6 +23,15 @@ Example:
 """
 
 from .collection import ImageCollection, write_image_collection
+from .cub import (
+    CUB_KEYPOINT_FLIP,
+    CUBKeypoints,
+    cub_split,
+    flip_keypoints,
+    load_cub_keypoints,
+    normalize_by_box,
+    synthetic_cub_keypoints,
+)
 from .synthetic import PoseDistribution, SyntheticCategory, camera_from_batch
 from .template import (
     CategoryTemplate,
@@ -32,6 +44,8 @@ from .template import (
 )
 
 __all__ = [
+    "CUB_KEYPOINT_FLIP",
+    "CUBKeypoints",
     "CategoryTemplate",
     "ImageCollection",
     "PoseDistribution",
@@ -39,9 +53,14 @@ __all__ = [
     "bend_modes",
     "bird_template",
     "camera_from_batch",
+    "cub_split",
+    "flip_keypoints",
     "keypoint_flip_from_names",
+    "load_cub_keypoints",
     "load_template",
     "mirror_permutation",
+    "normalize_by_box",
     "part_weights",
+    "synthetic_cub_keypoints",
     "write_image_collection",
 ]

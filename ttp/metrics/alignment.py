@@ -1,4 +1,5 @@
-r"""Similarity (Umeyama) alignment of point sets, and the vertex error after it."""
+r"""Similarity (Umeyama) alignment of point sets in 3D and in 2D (with mirrors), and the vertex
+error after it."""
 
 from __future__ import annotations
 
@@ -8,7 +9,13 @@ import torch
 
 from ttp.geometry import check_tensor, check_values, nearest_rotation
 
-__all__ = ["SimilarityAlignment", "aligned_vertex_error", "similarity_align"]
+__all__ = [
+    "Similarity2D",
+    "SimilarityAlignment",
+    "aligned_vertex_error",
+    "similarity_align",
+    "similarity_align_2d",
+]
 
 
 class SimilarityAlignment(NamedTuple):
@@ -182,3 +189,75 @@ def aligned_vertex_error(
     aligned = _similarity(verts, target, ones).aligned
     error = (aligned - target).norm(dim=-1).mean(dim=1)  # (B,)
     return error if unit is None else error / unit
+
+
+class Similarity2D(NamedTuple):
+    r"""A 2D similarity, possibly mirrored, on points as complex numbers:
+    :math:`y = a\, x' + \mu_y` with :math:`x' = x - \mu_x`, or its conjugate when mirrored.
+
+    Attributes:
+        a: (B,) complex: scale and rotation.
+        mirror: (B,) bool: the source is mirrored (x conjugated) first.
+        mu_x: (B, 2) the source centroid.
+        mu_y: (B, 2) the target centroid.
+    """
+
+    a: torch.Tensor
+    mirror: torch.Tensor
+    mu_x: torch.Tensor
+    mu_y: torch.Tensor
+
+    def apply(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, M, 2) the points mapped by the similarity."""
+        x = torch.view_as_complex((points - self.mu_x[:, None]).contiguous())
+        x = torch.where(self.mirror[:, None], x.conj(), x)
+        return torch.view_as_real(self.a[:, None] * x) + self.mu_y[:, None]
+
+
+def similarity_align_2d(
+    source: torch.Tensor,
+    target: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    *,
+    allow_mirror: bool = False,
+) -> Similarity2D:
+    r"""The 2D similarity that best maps ``source`` onto ``target`` (weighted least squares),
+    in closed form on complex numbers.
+
+    With weighted centroids removed, :math:`\min_a \sum_i w_i |a x_i - y_i|^2` is solved by
+    :math:`a = \sum_i w_i \bar x_i y_i / \sum_i w_i |x_i|^2` (scale :math:`|a|`, rotation
+    :math:`\arg a`); with ``allow_mirror`` the mirrored source (:math:`\bar x_i`) is fitted too
+    and the better of the two kept (the larger :math:`|\sum_i w_i \bar x_i y_i|`).
+
+    Args:
+        source: (B, N, 2) points.
+        target: (B, N, 2) points, the dtype of ``source``.
+        weights: (B, N) non-negative weights (0 for missing points), or None for ones.
+        allow_mirror: also consider mirror images.
+
+    Returns:
+        :class:`Similarity2D`; ``.apply(points)`` maps points of the source frame.
+
+    Example:
+        >>> x = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]]])
+        >>> y = 2 * x[..., [1, 0]] + 1  # x and y swapped: a mirror image, scaled and moved
+        >>> fit = similarity_align_2d(x, y, allow_mirror=True)
+        >>> bool(fit.mirror), torch.allclose(fit.apply(x), y)
+        (True, True)
+    """
+    sizes = check_tensor(source, "source", ("B", "N", 2))
+    check_tensor(target, "target", ("B", "N", 2), sizes=sizes)
+    if weights is None:
+        weights = source.new_ones(source.shape[:2])
+    check_tensor(weights, "weights", ("B", "N"), sizes=sizes)
+    tiny = torch.finfo(weights.dtype).tiny
+    total = weights.sum(-1, keepdim=True).clamp(min=tiny)
+    mu_x = (weights[..., None] * source).sum(1) / total
+    mu_y = (weights[..., None] * target).sum(1) / total
+    x = torch.view_as_complex((source - mu_x[:, None]).contiguous())
+    y = torch.view_as_complex((target - mu_y[:, None]).contiguous())
+    den = (weights * x.abs() ** 2).sum(-1).clamp(min=tiny)
+    direct = (weights * x.conj() * y).sum(-1)  # residual sum w|y|^2 - |direct|^2 / den
+    mirrored = (weights * x * y).sum(-1)
+    use = (mirrored.abs() > direct.abs()) & allow_mirror
+    return Similarity2D(torch.where(use, mirrored, direct) / den, use, mu_x, mu_y)

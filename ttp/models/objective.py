@@ -73,7 +73,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ttp.data import camera_from_batch
+from ttp.data import camera_from_batch, flip_keypoints
 from ttp.geometry import WeakPerspectiveCamera
 from ttp.geometry.validation import check_tensor
 from ttp.losses import (
@@ -174,15 +174,6 @@ class EquivarianceWarps:
         if not 0 <= self.translate <= 1:
             raise ValueError(f"translate: expected a fraction in [0, 1], got {self.translate!r}")
         object.__setattr__(self, "scale", (float(low), float(high)))
-
-
-def _flip_keypoints(
-    keypoints: torch.Tensor, visibility: torch.Tensor, keypoint_flip: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Keypoints of horizontally flipped images: x negated, re-indexed by the flip permutation."""
-    flip = keypoint_flip.to(keypoints.device)
-    mirrored = keypoints[:, flip] * keypoints.new_tensor([-1.0, 1.0])
-    return mirrored, visibility[:, flip]
 
 
 def _ground_truth_camera(batch: dict[str, torch.Tensor]) -> WeakPerspectiveCamera:
@@ -439,7 +430,7 @@ class TrainingObjective(nn.Module):
             )
         if visibility is None:
             visibility = keypoints.new_ones(keypoints.shape[:2])
-        mirrored, mirrored_visibility = _flip_keypoints(keypoints, visibility, self.keypoint_flip)
+        mirrored, mirrored_visibility = flip_keypoints(keypoints, visibility, self.keypoint_flip)
         return torch.cat((keypoints, mirrored)), torch.cat((visibility, mirrored_visibility))
 
     # One method per term, in the order of TERMS; each returns None where its inputs are absent.

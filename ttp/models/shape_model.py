@@ -619,6 +619,8 @@ class FitHistory:
         seconds: the time since the fit began.
         rigid: the :class:`RigidFactorization` the fit started from.
         gamma: the solver's ridge weight (``gamma`` times the mean image spread).
+        rigid_loss: the normalised objective of the rigid factorisation itself (its costs
+            over the same spread as ``loss``, without the prior), the baseline of ``loss``.
     """
 
     loss: tuple[float, ...]
@@ -626,6 +628,7 @@ class FitHistory:
     seconds: tuple[float, ...]
     rigid: RigidFactorization
     gamma: float
+    rigid_loss: float
 
 
 def _lifted_residual_modes(
@@ -904,5 +907,6 @@ def fit_shape_model(
             evaluations = budget
         bar.update(max(0, budget - evaluations))
     bar.close()
-    history = FitHistory(tuple(losses), tuple(modes), tuple(seconds), rigid, ridge)
+    rigid_loss = float(rigid.cost.sum() / total)
+    history = FitHistory(tuple(losses), tuple(modes), tuple(seconds), rigid, ridge, rigid_loss)
     return model, history
