@@ -293,7 +293,7 @@ def _table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=None, help="the shared data directory")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "cub_keypoints")
@@ -310,12 +310,13 @@ def main() -> None:
         check_writable_directory(args.out)
     except OSError as error:
         parser.error(f"--out: {error}")
-    torch.set_num_threads(args.threads)
-    start = time.perf_counter()
-    iterations = args.iterations or (QUICK_ITERATIONS if args.quick else FULL_ITERATIONS)
-    max_images = args.max_images or (QUICK_IMAGES if args.quick else None)
+    args.iterations = args.iterations or (QUICK_ITERATIONS if args.quick else FULL_ITERATIONS)
+    args.max_images = args.max_images or (QUICK_IMAGES if args.quick else None)
+    return args
 
-    # data, split, flips, queries
+
+def load_split(args: argparse.Namespace) -> dict:
+    """The annotations, the split, the training instances with their flips, the queries."""
     root = data_root(args.data)
     has_cub = (root / "cub" / "part_locs.txt").is_file()
     if args.synthetic or not has_cub:
@@ -324,29 +325,40 @@ def main() -> None:
         data, source = synthetic_cub_keypoints(args.seed), "synthetic"
     else:
         data, source = load_cub_keypoints(root / "cub"), "cub"
-    names = data.names
     test_all = cub_split(data.classes)
-    keep = subset(len(test_all), max_images)
+    keep = subset(len(test_all), args.max_images)
     u = normalize_by_box(data.points[keep], data.visible[keep], data.box[keep])
     v = torch.as_tensor(data.visible[keep], dtype=torch.float64)
     test = torch.as_tensor(test_all[keep])
     mirrored = flip_keypoints(u[~test], v[~test], data.flip)  # the left/right flips
-    u_train, v_train = torch.cat([u[~test], mirrored[0]]), torch.cat([v[~test], mirrored[1]])
-    u_test, v_test = u[test], v[test]
-    queries = hide_one_queries(v_test, MIN_VISIBLE)
     validation_images = QUICK_VALIDATION_IMAGES if args.quick else VALIDATION_IMAGES
     val_rows = torch.as_tensor(subset(int((~test).sum()), validation_images))
-    u_val = u[~test][val_rows]
-    val_queries = hide_one_queries(v[~test][val_rows], MIN_VISIBLE)
+    split = {
+        "data": data,
+        "source": source,
+        "root": root,
+        "images": len(keep),
+        "u_train_unflipped": u[~test],
+        "v_train_unflipped": v[~test],
+        "u_train": torch.cat([u[~test], mirrored[0]]),
+        "v_train": torch.cat([v[~test], mirrored[1]]),
+        "u_test": u[test],
+        "queries": hide_one_queries(v[test], MIN_VISIBLE),
+        "u_val": u[~test][val_rows],
+        "val_queries": hide_one_queries(v[~test][val_rows], MIN_VISIBLE),
+    }
     print(
         f"{source}: {len(keep)} images, train {int((~test).sum())} (x2 with flips), "
-        f"test {int(test.sum())}, {len(queries.image)} hidden-part queries",
+        f"test {int(test.sum())}, {len(split['queries'].image)} hidden-part queries",
         flush=True,
     )
+    return split
 
-    methods: dict[str, dict] = {}
+
+def layout_baseline(split: dict) -> dict:
+    """The mean 2D layout of the train images, aligned to the remaining keypoints."""
     t0 = time.perf_counter()
-    layout = procrustes_mean_2d(u[~test], v[~test])  # mirrors come from the alignment
+    layout = procrustes_mean_2d(split["u_train_unflipped"], split["v_train_unflipped"])
     fit_seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
 
@@ -354,98 +366,141 @@ def main() -> None:
         source = layout.expand(len(points), -1, -1)
         return similarity_align_2d(source, points, visibility, allow_mirror=True).apply(source)
 
-    predicted = hide_one_predictions(aligned_layout, u_test, queries)
-    methods["mean 2D layout"] = {
+    u, queries = split["u_test"], split["queries"]
+    predicted = hide_one_predictions(aligned_layout, u, queries)
+    return {
         "K": None,
-        **report(hide_one_pck(predicted, u_test, queries, NORMALIZER, THRESHOLDS), names),
+        **report(hide_one_pck(predicted, u, queries, NORMALIZER, THRESHOLDS), split["data"].names),
         "fit_seconds": fit_seconds,
         "eval_seconds": time.perf_counter() - t0,
     }
 
-    if data.sfm_shape is not None:
-        shape = torch.as_tensor(data.sfm_shape, dtype=torch.float64)
-        cmr = DeformableShapeModel(shape, solver=PoseDeformSolver(check_values=False))
-        methods["CMR SfM mean shape (rigid)"] = {"K": 0, **evaluated(cmr, u_test, queries, names)}
-        methods["CMR SfM mean shape (rigid)"]["fit_seconds"] = 0.0
-        m = methods["CMR SfM mean shape (rigid)"]
-        print(f"CMR SfM mean shape: PCK@0.1 {m['pck@0.1']:.4f}, PCK@0.15 {m['pck@0.15']:.4f} "
-              f"(test {m['eval_seconds']:.0f} s)", flush=True)  # fmt: skip
 
+def sfm_baseline(split: dict) -> dict:
+    """CMR's SfM mean shape as a fixed rigid model."""
+    shape = torch.as_tensor(split["data"].sfm_shape, dtype=torch.float64)
+    cmr = DeformableShapeModel(shape, solver=PoseDeformSolver(check_values=False))
+    result = {"K": 0, **evaluated(cmr, split["u_test"], split["queries"], split["data"].names)}
+    result["fit_seconds"] = 0.0
+    pck = f"PCK@0.1 {result['pck@0.1']:.4f}, PCK@0.15 {result['pck@0.15']:.4f}"
+    print(f"CMR SfM mean shape: {pck} (test {result['eval_seconds']:.0f} s)", flush=True)
+    return result
+
+
+def fit_and_evaluate(
+    k: int, split: dict, args: argparse.Namespace, generator: torch.Generator
+) -> tuple[DeformableShapeModel, dict]:
+    """Fit the K-mode model, choose its test-time ridge on the validation queries, evaluate."""
+    names = split["data"].names
+    t0 = time.perf_counter()
+    model, history = fit_shape_model(
+        split["u_train"], split["v_train"], num_modes=k, iterations=args.iterations,
+        gamma=args.gamma, generator=generator,
+    )  # fmt: skip
+    fit_seconds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ridge, validation = select_ridge(model, split["u_val"], split["val_queries"])
+    select_seconds = time.perf_counter() - t0
+    result = evaluated(with_ridge(model, ridge), split["u_test"], split["queries"], names)
+    if ridge != history.gamma:
+        as_fit = evaluated(model, split["u_test"], split["queries"], names)
+        result["eval_seconds"] += as_fit["eval_seconds"]
+    else:
+        as_fit = result
+    entry = {
+        "K": k,
+        **result,
+        "as_fit": {
+            "ridge": history.gamma,
+            "pck@0.1": as_fit["pck@0.1"],
+            "pck@0.15": as_fit["pck@0.15"],
+            "converged": as_fit["converged"],
+        },
+        "ridge": ridge,
+        "ridge_over_fit_ridge": ridge / history.gamma,
+        "ridge_validation_pck@0.1": validation,
+        "fit_seconds": fit_seconds,
+        "select_seconds": select_seconds,
+        "fit_evaluations": len(history.loss),
+        "fit_loss_rigid_init": history.rigid_loss,
+        "fit_loss_first": history.loss[0],
+        "fit_loss_final": history.loss[-1],
+    }
+    name = "rigid (K = 0)" if k == 0 else f"K = {k}"
+    print(
+        f"{name}: PCK@0.1 {result['pck@0.1']:.4f}, PCK@0.15 {result['pck@0.15']:.4f} "
+        f"(fit {fit_seconds:.0f} s, ridge selection {select_seconds:.0f} s, "
+        f"test {result['eval_seconds']:.0f} s)",
+        flush=True,
+    )
+    return model, entry
+
+
+def modes_figure(model: DeformableShapeModel, split: dict, path: Path) -> dict:
+    """The figure of the largest model's template and main modes, and its metrics entry."""
+    data, u_train, v_train = split["data"], split["u_train"], split["v_train"]
+    with torch.no_grad():
+        rows = torch.as_tensor(subset(len(u_train), 2000))
+        if model.num_modes:
+            std = model.solve(u_train[rows], v_train[rows]).coefficients.std(0)
+        else:
+            std = u_train.new_zeros(0)
+    reference = data.sfm_shape if data.sfm_shape is not None else data.true_shape
+    shown = figure(model, std, reference, path)
+    return {
+        "path": path.name,
+        "K": model.num_modes,
+        "modes_shown": shown,
+        "coefficient_std": [round(float(s), 4) for s in std],
+        "reference": "CMR SfM mean shape" if split["source"] == "cub" else "synthetic template",
+    }
+
+
+def write_report(metrics: dict, out: Path) -> str:
+    """metrics.json and results.md; returns the table."""
+    atomic_write_text(json.dumps(metrics, indent=2), out / "metrics.json")
+    table = _table(metrics)
+    protocol, source = metrics["protocol"], metrics["data"]
+    atomic_write_text(
+        f"# CUB hide-one-keypoint PCK ({source}{', quick' if metrics['quick'] else ''})\n\n"
+        f"{protocol['queries']} queries from {protocol['test_images_evaluated']} test images; "
+        f"train {metrics['split']['train_images']} images (x2 with flips); "
+        f"{metrics['fit']['iterations']} cost evaluations per fit; {metrics['threads']} "
+        f"threads; wall time {metrics['wall_seconds']:.0f} s.\n\n{table}\n",
+        out / "results.md",
+    )
+    return table
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    start = time.perf_counter()
+    split = load_split(args)
+    methods = {"mean 2D layout": layout_baseline(split)}
+    if split["data"].sfm_shape is not None:
+        methods["CMR SfM mean shape (rigid)"] = sfm_baseline(split)
     largest = None
     generator = torch.Generator().manual_seed(args.seed)
     for k in sorted(set(args.modes)):
-        t0 = time.perf_counter()
-        model, history = fit_shape_model(
-            u_train, v_train, num_modes=k, iterations=iterations, gamma=args.gamma,
-            generator=generator,
-        )  # fmt: skip
-        fit_seconds = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        ridge, validation = select_ridge(model, u_val, val_queries)
-        select_seconds = time.perf_counter() - t0
-        result = evaluated(with_ridge(model, ridge), u_test, queries, names)
-        if ridge != history.gamma:
-            as_fit = evaluated(model, u_test, queries, names)
-            result["eval_seconds"] += as_fit["eval_seconds"]
-        else:
-            as_fit = result
-        name = "rigid (K = 0)" if k == 0 else f"K = {k}"
-        methods[name] = {
-            "K": k,
-            **result,
-            "as_fit": {
-                "ridge": history.gamma,
-                "pck@0.1": as_fit["pck@0.1"],
-                "pck@0.15": as_fit["pck@0.15"],
-                "converged": as_fit["converged"],
-            },
-            "ridge": ridge,
-            "ridge_over_fit_ridge": ridge / history.gamma,
-            "ridge_validation_pck@0.1": validation,
-            "fit_seconds": fit_seconds,
-            "select_seconds": select_seconds,
-            "fit_evaluations": len(history.loss),
-            "fit_loss_rigid_init": history.rigid_loss,
-            "fit_loss_first": history.loss[0],
-            "fit_loss_final": history.loss[-1],
-        }
-        print(
-            f"{name}: PCK@0.1 {result['pck@0.1']:.4f}, PCK@0.15 {result['pck@0.15']:.4f} "
-            f"(fit {fit_seconds:.0f} s, ridge selection {select_seconds:.0f} s, "
-            f"test {result['eval_seconds']:.0f} s)",
-            flush=True,
-        )
-        largest = model
-
+        largest, entry = fit_and_evaluate(k, split, args, generator)
+        methods["rigid (K = 0)" if k == 0 else f"K = {k}"] = entry
     figures = {}
     if largest is not None:
-        with torch.no_grad():
-            rows = torch.as_tensor(subset(len(u_train), 2000))
-            if largest.num_modes:
-                std = largest.solve(u_train[rows], v_train[rows]).coefficients.std(0)
-            else:
-                std = u_train.new_zeros(0)
-        reference = data.sfm_shape if data.sfm_shape is not None else data.true_shape
-        shown = figure(largest, std, reference, args.out / "shape_modes.png")
-        figures["shape_modes"] = {
-            "path": "shape_modes.png",
-            "K": largest.num_modes,
-            "modes_shown": shown,
-            "coefficient_std": [round(float(s), 4) for s in std],
-            "reference": "CMR SfM mean shape" if source == "cub" else "synthetic template",
-        }
-
+        figures["shape_modes"] = modes_figure(largest, split, args.out / "shape_modes.png")
+    queries, val_queries = split["queries"], split["val_queries"]
+    train_images = len(split["u_train_unflipped"])
     metrics = {
-        "data": source,
-        "data_path": str(root / "cub") if source == "cub" else None,
+        "data": split["source"],
+        "data_path": str(split["root"] / "cub") if split["source"] == "cub" else None,
         "quick": args.quick,
         "split": {
             "rule": "within each class, the images in image-id order alternate train, test",
-            "images": len(keep),
-            "train_images": int((~test).sum()),
-            "test_images": int(test.sum()),
-            "train_frames_with_flips": len(u_train),
-            "validation_images": len(val_rows),
+            "images": split["images"],
+            "train_images": train_images,
+            "test_images": len(split["u_test"]),
+            "train_frames_with_flips": len(split["u_train"]),
+            "validation_images": len(split["u_val"]),
         },
         "protocol": {
             "queries": len(queries.image),
@@ -456,7 +511,7 @@ def main() -> None:
             "normalizer": "max(bbox width, bbox height)",
             "ridge_factors": list(RIDGE_FACTORS),
         },
-        "fit": {"iterations": iterations, "gamma": args.gamma, "dtype": "float64"},
+        "fit": {"iterations": args.iterations, "gamma": args.gamma, "dtype": "float64"},
         "methods": methods,
         "figures": figures,
         "wall_seconds": time.perf_counter() - start,
@@ -465,18 +520,7 @@ def main() -> None:
         "python": platform.python_version(),
         "commit": _commit(),
     }
-    atomic_write_text(json.dumps(metrics, indent=2), args.out / "metrics.json")
-    table = _table(metrics)
-    protocol = metrics["protocol"]
-    atomic_write_text(
-        f"# CUB hide-one-keypoint PCK ({source}{', quick' if args.quick else ''})\n\n"
-        f"{protocol['queries']} queries from {protocol['test_images_evaluated']} test images; "
-        f"train {metrics['split']['train_images']} images (x2 with flips); "
-        f"{iterations} cost evaluations per fit; {args.threads} threads; "
-        f"wall time {metrics['wall_seconds']:.0f} s.\n\n{table}\n",
-        args.out / "results.md",
-    )
-    print(table)
+    print(write_report(metrics, args.out))
     print(f"wrote metrics.json, results.md and shape_modes.png to {args.out}")
 
 
