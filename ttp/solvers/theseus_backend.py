@@ -46,7 +46,54 @@ class _SqrtFiniteGrad(torch.autograd.Function):
         return grad * 0.5 / root.clamp(min=torch.finfo(root.dtype).tiny ** 0.5)
 
 
+def _data_and_state(cost) -> tuple[Correspondences, wp.State]:
+    """The cost function's Theseus variables as the native solver's data and state."""
+    b, n = cost.points2d.shape[0], cost.points2d.shape[1] // 2
+    k = cost.basis.shape[1] // (3 * n)
+    points2d = cost.points2d.tensor.reshape(b, n, 2)
+    data = Correspondences(
+        points2d,
+        cost.root_visibility.tensor**2,
+        cost.template.tensor.reshape(b, n, 3),
+        cost.basis.tensor.reshape(b, k, n, 3),
+        points2d.new_zeros(()),
+    )
+    c = cost.coefficients.tensor if cost.coefficients is not None else points2d.new_zeros(b, 0)
+    state = wp.State(cost.rotation.tensor, cost.translation.tensor, cost.log_scale.tensor[:, 0], c)
+    return data, state
+
+
+def _weighted_residual(cost, data: Correspondences, projected: torch.Tensor) -> torch.Tensor:
+    """(B, 2N) ``sqrt(v_i) (u_i - projected_i)``."""
+    r = (data.points2d - projected) * cost.root_visibility.tensor[..., None]
+    return r.reshape(r.shape[0], -1)
+
+
+def _residual_jacobians(cost) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The Jacobians of the weighted residual for the optimised variables, in Theseus'
+    right-perturbation convention, and the residual."""
+    data, state = _data_and_state(cost)
+    rotated, projected = wp.project(state, wp.shape_points(state, data))
+    W = data.rotate_basis(state.rotation)
+    J = wp.jacobian(state, rotated, W).permute(0, 2, 3, 1)  # (B, N, 2, 6 + K), left
+    J = -cost.root_visibility.tensor[..., None, None] * J
+    b = J.shape[0]
+    blocks = {
+        "rotation": J[..., :3] @ state.rotation[:, None],
+        "translation": J[..., 3:5],
+        "log_scale": J[..., 5:6],
+        "coefficients": J[..., 6:],
+    }
+    jacobians = [blocks[n].reshape(b, -1, blocks[n].shape[-1]) for n in cost.optimised]
+    return jacobians, _weighted_residual(cost, data, projected)
+
+
+_VARIABLES = ("rotation", "translation", "log_scale", "coefficients")
+_AUX = ("points2d", "root_visibility", "template", "basis")
+
+
 def _cost_function_class():
+    """The cost function class (defined on demand: its base class is theseus')."""
     th = require("theseus", 'backend="theseus"')
 
     class WeakPerspectiveReprojection(th.CostFunction):
@@ -57,90 +104,34 @@ def _cost_function_class():
         ):
             super().__init__(weight, name=name)
             self.solved = frozenset(solved)
-            self.rotation = rotation
-            self.translation = translation
-            self.log_scale = log_scale
-            self.coefficients = coefficients
+            self.rotation, self.translation = rotation, translation
+            self.log_scale, self.coefficients = log_scale, coefficients
             self.points2d, self.root_visibility, self.template, self.basis = aux
-            optim = [
-                n
-                for n, v in (
-                    ("rotation", rotation),
-                    ("translation", translation),
-                    ("log_scale", log_scale),
-                    ("coefficients", coefficients),
-                )
+            values = (rotation, translation, log_scale, coefficients)
+            self.optimised = [
+                n for n, v in zip(_VARIABLES, values, strict=True)
                 if v is not None and n in self.solved
-            ]
-            self.register_optim_vars(optim)
-            aux_names = ["points2d", "root_visibility", "template", "basis"]
-            for n in ("translation", "log_scale"):
-                if n not in self.solved:
-                    aux_names.append(n)
-            self.register_aux_vars(aux_names)
-            self._optim = optim
-
-        def _data_state(self):
-            b, n = self.points2d.shape[0], self.points2d.shape[1] // 2
-            k = self.basis.shape[1] // (3 * n)
-            data = Correspondences(
-                self.points2d.tensor.reshape(b, n, 2),
-                self.root_visibility.tensor**2,
-                self.template.tensor.reshape(b, n, 3),
-                self.basis.tensor.reshape(b, k, n, 3),
-                self.points2d.tensor.new_zeros(()),
-            )
-            c = (
-                self.coefficients.tensor
-                if self.coefficients is not None
-                else data.points2d.new_zeros(b, 0)
-            )
-            state = wp.State(
-                self.rotation.tensor,
-                self.translation.tensor,
-                self.log_scale.tensor[:, 0],
-                c,
-            )
-            return data, state
+            ]  # fmt: skip
+            self.register_optim_vars(self.optimised)
+            fixed = [n for n in ("translation", "log_scale") if n not in self.solved]
+            self.register_aux_vars([*_AUX, *fixed])
 
         def error(self):
-            data, state = self._data_state()
+            data, state = _data_and_state(self)
             _, projected = wp.project(state, wp.shape_points(state, data))
-            r = (data.points2d - projected) * self.root_visibility.tensor[..., None]
-            return r.reshape(r.shape[0], -1)
+            return _weighted_residual(self, data, projected)
 
         def jacobians(self):
-            data, state = self._data_state()
-            points = wp.shape_points(state, data)
-            rotated, projected = wp.project(state, points)
-            W = data.rotate_basis(state.rotation)
-            J = wp.jacobian(state, rotated, W).permute(0, 2, 3, 1)  # (B, N, 2, 6 + K), left
-            weight = self.root_visibility.tensor[..., None, None]
-            J = -weight * J
-            b = J.shape[0]
-            blocks = {
-                "rotation": J[..., :3] @ state.rotation[:, None],
-                "translation": J[..., 3:5],
-                "log_scale": J[..., 5:6],
-                "coefficients": J[..., 6:],
-            }
-            jacs = [blocks[n].reshape(b, -1, blocks[n].shape[-1]) for n in self._optim]
-            r = (data.points2d - projected) * self.root_visibility.tensor[..., None]
-            return jacs, r.reshape(b, -1)
+            return _residual_jacobians(self)
 
         def dim(self):
             return self.points2d.shape[1]
 
         def _copy_impl(self, new_name=None):
-            def cp(v):
-                return None if v is None else v.copy()
-
+            values = (self.rotation, self.translation, self.log_scale, self.coefficients)
             aux = (self.points2d, self.root_visibility, self.template, self.basis)
             return WeakPerspectiveReprojection(
-                cp(self.rotation),
-                cp(self.translation),
-                cp(self.log_scale),
-                cp(self.coefficients),
+                *(None if v is None else v.copy() for v in values),
                 tuple(v.copy() for v in aux),
                 self.weight.copy(),
                 self.solved,
@@ -182,6 +173,97 @@ def _levenberg_marquardt_class():
     return LevenbergMarquardt
 
 
+def _variables(th, data: Correspondences, start, solve_similarity: bool, fixed):
+    """The optimised variables (the similarity's as auxiliary ones when it is fixed) and the
+    auxiliary data of the cost."""
+    b, n = data.points2d.shape[:2]
+    k = data.num_modes
+    rotation = th.SO3(tensor=start.rotation, name="rotation")
+    if solve_similarity:
+        translation = th.Vector(tensor=start.translation, name="translation")
+        log_scale = th.Vector(tensor=start.log_scale[:, None], name="log_scale")
+    else:
+        translation = th.Variable(fixed[0], name="translation_fixed")
+        log_scale = th.Variable(fixed[1][:, None], name="log_scale_fixed")
+    coefficients = th.Vector(tensor=start.coefficients, name="coefficients") if k else None
+    aux = (
+        th.Variable(data.points2d.reshape(b, 2 * n), name="points2d"),
+        th.Variable(_SqrtFiniteGrad.apply(data.visibility), name="root_visibility"),
+        th.Variable(data.template.expand(b, n, 3).reshape(b, 3 * n), name="template"),
+        th.Variable(data.basis.expand(b, k, n, 3).reshape(b, 3 * k * n), name="basis"),
+    )
+    return (rotation, translation, log_scale, coefficients), aux
+
+
+def _objective(th, data: Correspondences, start, variables, aux, solved):
+    """The reprojection cost plus, with modes, the ridge prior on the coefficients."""
+    dtype, b = data.points2d.dtype, data.points2d.shape[0]
+    one = th.ScaleCostWeight(torch.ones((), dtype=dtype, device=data.points2d.device))
+    objective = th.Objective(dtype=dtype)
+    objective.add(_cost_function_class()(*variables, aux, one, solved, name="reprojection"))
+    if data.num_modes:
+        ridge = _SqrtFiniteGrad.apply(data.ridge_weight).expand(b, 1).contiguous()
+        prior_weight = th.ScaleCostWeight(th.Variable(ridge, name="ridge"))
+        zero = th.Vector(tensor=torch.zeros_like(start.coefficients), name="zero")
+        objective.add(th.Difference(variables[3], zero, prior_weight, name="ridge_prior"))
+    return objective
+
+
+def _layer(th, objective, *, max_iters: int, tol: float, spread: torch.Tensor, num_points: int):
+    """The TheseusLayer with this module's Levenberg-Marquardt and its stopping floors."""
+    dtype = spread.dtype
+    eps = torch.finfo(dtype).eps
+    # Theseus' relative test is 0/0 on an exact start; an absolute floor at rounding level.
+    exact_fit = float(((100 * eps) ** 2 * spread.mean()).clamp(min=torch.finfo(dtype).tiny))
+    optimizer = _levenberg_marquardt_class()(
+        objective,
+        max_iterations=max_iters,
+        abs_err_tolerance=exact_fit,
+        # Theseus stops on the relative change of the error, whose rounding over 2N squared
+        # residuals is about eps sqrt(2N): below that (float32) it would never stop.
+        rel_err_tolerance=max(tol, 4 * eps * (2 * num_points) ** 0.5),
+        step_size=1.0,
+    )
+    layer = th.TheseusLayer(optimizer)
+    layer.to(device=spread.device, dtype=dtype)
+    return layer
+
+
+#: Theseus' optimiser settings for the layer's forward.
+_OPTIMIZER_KWARGS = {
+    "backward_mode": "implicit",
+    "damping": 1e-3,
+    "adaptive_damping": True,
+    # Accept any step that lowers the error (the default, a gain ratio above 0.1, rejects the
+    # useful steps of large-residual problems and then reports convergence when the error
+    # stops changing), damping scaled like the native one.
+    "damping_accept": 1e-4,
+    "ellipsoidal_damping": True,
+    "track_best_solution": False,
+}
+
+
+def _stationary(
+    final: wp.State, data: Correspondences, free: torch.Tensor, spread: torch.Tensor
+) -> torch.Tensor:
+    """(B,) bool: the Newton decrement of the Gauss-Newton model at the solution is below
+    eps^(3/4) of the cost. Theseus reports CONVERGED when the error stops changing, which also
+    happens after a run of rejected steps away from a minimum."""
+    dtype = spread.dtype
+    eps = torch.finfo(dtype).eps
+    lin = wp.linearise(final, data)
+    A = wp.restrict(lin.hessian, free)
+    g = wp.restrict(lin.gradient, free)
+    diag = A.diagonal(dim1=-2, dim2=-1)
+    floor = eps * diag.amax(-1, keepdim=True) + torch.finfo(dtype).tiny ** 0.5
+    L, info = torch.linalg.cholesky_ex(A + torch.diag_embed(floor.expand_as(diag)))
+    decrement = (torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1) * g).sum(-1)
+    stationary = (info == 0) & (decrement <= eps**0.75 * lin.cost + (100 * eps) ** 2 * spread)
+    from ._solve import well_posed
+
+    return stationary & well_posed(data, A) & torch.isfinite(lin.cost)
+
+
 def theseus_solve(
     data: Correspondences,
     *,
@@ -196,86 +278,30 @@ def theseus_solve(
     """Solve with Theseus' LM from the same start as the native backend; returns ``Solved``."""
     th = require("theseus", 'backend="theseus"')
 
-    from ._solve import Solved, initial_state, well_posed
+    from ._solve import Solved, initial_state
 
     b, n = data.points2d.shape[:2]
     k = data.num_modes
-    dtype = data.points2d.dtype
     with torch.no_grad():
         detached = Correspondences(*(x.detach() for x in data))
         start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
-
+        spread = (detached.visibility * (detached.points2d**2).sum(-1)).sum(-1)
     solve_similarity = bool(free[3])
-    solved = {"rotation", "coefficients"} | (
-        {"translation", "log_scale"} if solve_similarity else set()
-    )
-
-    rotation = th.SO3(tensor=start.rotation, name="rotation")
-    translation = th.Vector(tensor=start.translation, name="translation")
-    log_scale = th.Vector(tensor=start.log_scale[:, None], name="log_scale")
-    if not solve_similarity:
-        translation = th.Variable(fixed[0], name="translation_fixed")
-        log_scale = th.Variable(fixed[1][:, None], name="log_scale_fixed")
-    coefficients = th.Vector(tensor=start.coefficients, name="coefficients") if k else None
-    aux = (
-        th.Variable(data.points2d.reshape(b, 2 * n), name="points2d"),
-        th.Variable(_SqrtFiniteGrad.apply(data.visibility), name="root_visibility"),
-        th.Variable(data.template.expand(b, n, 3).reshape(b, 3 * n), name="template"),
-        th.Variable(data.basis.expand(b, k, n, 3).reshape(b, 3 * k * n), name="basis"),
-    )
-    one = th.ScaleCostWeight(torch.ones((), dtype=dtype, device=data.points2d.device))
-    cost = _cost_function_class()(
-        rotation, translation, log_scale, coefficients, aux, one, solved, name="reprojection"
-    )
-    objective = th.Objective(dtype=dtype)
-    objective.add(cost)
-    if k:
-        gamma = data.ridge_weight
-        prior_weight = th.ScaleCostWeight(
-            th.Variable(_SqrtFiniteGrad.apply(gamma).expand(b, 1).contiguous(), name="ridge")
-        )
-        zero = th.Vector(tensor=torch.zeros_like(start.coefficients), name="zero")
-        objective.add(th.Difference(coefficients, zero, prior_weight, name="ridge_prior"))
-    eps = torch.finfo(dtype).eps
-    spread = (detached.visibility * (detached.points2d**2).sum(-1)).sum(-1)
-    # Theseus' relative test is 0/0 on an exact start; an absolute floor at rounding level.
-    exact_fit = float(((100 * eps) ** 2 * spread.mean()).clamp(min=torch.finfo(dtype).tiny))
-    optimizer = _levenberg_marquardt_class()(
-        objective,
-        max_iterations=max_iters,
-        abs_err_tolerance=exact_fit,
-        # Theseus stops on the relative change of the error, whose rounding over 2N squared
-        # residuals is about eps sqrt(2N): below that (float32) it would never stop.
-        rel_err_tolerance=max(tol, 4 * eps * (2 * n) ** 0.5),
-        step_size=1.0,
-    )
-    layer = th.TheseusLayer(optimizer)
-    layer.to(device=data.points2d.device, dtype=dtype)
+    solved = {"rotation", "coefficients"}
+    if solve_similarity:
+        solved |= {"translation", "log_scale"}
+    variables, aux = _variables(th, data, start, solve_similarity, fixed)
+    objective = _objective(th, data, start, variables, aux, solved)
+    layer = _layer(th, objective, max_iters=max_iters, tol=tol, spread=spread, num_points=n)
+    suffix = "" if solve_similarity else "_fixed"
     inputs = {
         "rotation": start.rotation,
-        "translation" if solve_similarity else "translation_fixed": (
-            start.translation if solve_similarity else fixed[0]
-        ),
-        "log_scale" if solve_similarity else "log_scale_fixed": (
-            start.log_scale[:, None] if solve_similarity else fixed[1][:, None]
-        ),
+        f"translation{suffix}": start.translation if solve_similarity else fixed[0],
+        f"log_scale{suffix}": (start.log_scale if solve_similarity else fixed[1])[:, None],
     }
     if k:
         inputs["coefficients"] = start.coefficients
-    solution, info = layer.forward(
-        inputs,
-        optimizer_kwargs={
-            "backward_mode": "implicit",
-            "damping": 1e-3,
-            "adaptive_damping": True,
-            # Accept any step that lowers the error (the default, a gain ratio above 0.1,
-            # rejects the useful steps of large-residual problems and then reports
-            # convergence when the error stops changing), damping scaled like the native one.
-            "damping_accept": 1e-4,
-            "ellipsoidal_damping": True,
-            "track_best_solution": False,
-        },
-    )
+    solution, info = layer.forward(inputs, optimizer_kwargs=_OPTIMIZER_KWARGS)
     R = solution["rotation"]
     if solve_similarity:
         t, log_s = solution["translation"], solution["log_scale"][:, 0]
@@ -283,21 +309,7 @@ def theseus_solve(
         t, log_s = fixed[0], fixed[1]
     c = solution["coefficients"] if k else data.points2d.new_zeros(b, 0)
     with torch.no_grad():
-        # Theseus reports CONVERGED when the error stops changing, which also happens after a
-        # run of rejected steps away from a minimum: require stationarity too (a Newton
-        # decrement below eps^(3/4) of the cost, on the Gauss-Newton model).
         final = wp.State(R.detach(), t.detach(), log_s.detach(), c.detach())
-        lin = wp.linearise(final, detached)
-        A = wp.restrict(lin.hessian, free)
-        g = wp.restrict(lin.gradient, free)
-        diag = A.diagonal(dim1=-2, dim2=-1)
-        floor = eps * diag.amax(-1, keepdim=True) + torch.finfo(dtype).tiny ** 0.5
-        L, info_chol = torch.linalg.cholesky_ex(A + torch.diag_embed(floor.expand_as(diag)))
-        decrement = (torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1) * g).sum(-1)
-        stationary = (info_chol == 0) & (
-            decrement <= eps**0.75 * lin.cost + (100 * eps) ** 2 * spread
-        )
-        converged = stationary & well_posed(detached, A)
-        converged = converged & torch.isfinite(lin.cost)
+        converged = _stationary(final, detached, free, spread)
     iterations = info.converged_iter.to(device=data.points2d.device)
     return Solved(R, t, log_s.exp(), c, converged, iterations)
