@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from ttp.data import ImageCollection, SyntheticCategory, write_image_collection
 from ttp.data.collection import _flip_sample
-from ttp.data.template import CUB_KEYPOINT_FLIP
+from ttp.data.cub import CUB_KEYPOINT_FLIP
 from ttp.geometry import ShapeError
 
 SIZE = 48

@@ -24,7 +24,8 @@ from ttp.data import (
     mirror_permutation,
     part_weights,
 )
-from ttp.data.template import CUB_KEYPOINT_FLIP, CUB_KEYPOINT_NAMES, MODE_NAMES, PART_NAMES
+from ttp.data.bends import MODE_NAMES, PART_NAMES
+from ttp.data.cub import CUB_KEYPOINT_FLIP, CUB_KEYPOINT_NAMES
 from ttp.geometry import ShapeError, face_normals, mesh_edges
 
 F64 = torch.float64

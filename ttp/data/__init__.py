@@ -22,6 +22,8 @@ Example:
     ['bbox', 'coefficients', 'image', 'index']
 """
 
+from .bends import bend_modes, part_weights
+from .bird import bird_template
 from .collection import ImageCollection, write_image_collection
 from .cub import (
     CUB_KEYPOINT_FLIP,
@@ -32,16 +34,9 @@ from .cub import (
     normalize_by_box,
     synthetic_cub_keypoints,
 )
+from .symmetry import keypoint_flip_from_names, mirror_permutation
 from .synthetic import PoseDistribution, SyntheticCategory, camera_from_batch
-from .template import (
-    CategoryTemplate,
-    bend_modes,
-    bird_template,
-    keypoint_flip_from_names,
-    load_template,
-    mirror_permutation,
-    part_weights,
-)
+from .template import CategoryTemplate, load_template
 
 __all__ = [
     "CUB_KEYPOINT_FLIP",

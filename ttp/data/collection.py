@@ -38,7 +38,7 @@ from ttp._optional import require
 from ttp.geometry import ShapeError, check_choice, check_tensor
 
 from ._common import as_index, splitmix64
-from .template import keypoint_flip_from_names
+from .symmetry import keypoint_flip_from_names
 
 __all__ = ["ImageCollection", "write_image_collection"]
 

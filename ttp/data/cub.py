@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .template import keypoint_flip_from_names
+from .symmetry import keypoint_flip_from_names
 
 __all__ = [
     "CUB_KEYPOINT_FLIP",
+    "CUB_KEYPOINT_NAMES",
     "CUBKeypoints",
     "cub_split",
     "flip_keypoints",
@@ -28,8 +29,27 @@ __all__ = [
     "synthetic_cub_keypoints",
 ]
 
-#: The horizontal-flip permutation of the 15 CUB parts (0-based): part ``j`` of the mirrored
-#: bird is part ``CUB_KEYPOINT_FLIP[j]`` of the original (left eye, leg, wing <-> right).
+#: the 15 CUB-200-2011 part names in CUB's order (``parts.txt``); the procedural bird uses them
+CUB_KEYPOINT_NAMES = (
+    "back",
+    "beak",
+    "belly",
+    "breast",
+    "crown",
+    "forehead",
+    "left_eye",
+    "left_leg",
+    "left_wing",
+    "nape",
+    "right_eye",
+    "right_leg",
+    "right_wing",
+    "tail",
+    "throat",
+)
+
+#: the horizontal-flip permutation of the 15 CUB parts: part ``j`` of a flipped image is part
+#: ``CUB_KEYPOINT_FLIP[j]`` of the original, mirrored
 CUB_KEYPOINT_FLIP = (0, 1, 2, 3, 4, 5, 10, 11, 12, 9, 6, 7, 8, 13, 14)
 _NUM_PARTS = len(CUB_KEYPOINT_FLIP)
 

@@ -40,7 +40,8 @@ from ttp.render import interpolate, rasterize, vertex_visibility
 
 from . import _appearance as appearance
 from ._common import as_index, splitmix64
-from .template import CategoryTemplate, bird_template, load_template
+from .bird import bird_template
+from .template import CategoryTemplate, load_template
 
 __all__ = ["SPLITS", "PoseDistribution", "SyntheticCategory", "camera_from_batch"]
 
