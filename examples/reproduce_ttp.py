@@ -57,7 +57,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ttp.data import SyntheticCategory, bird_template, load_template
-from ttp.geometry import WeakPerspectiveCamera, save_mesh, so3_exp, vertex_normals
+from ttp.geometry import WeakPerspectiveCamera, save_mesh, so3_exp
 from ttp.models import (
     METRICS,
     TTP,
@@ -75,7 +75,7 @@ from ttp.models import (
     seed_everything,
     summarize,
 )
-from ttp.render import interpolate, rasterize
+from ttp.render import render_shaded
 from ttp.solvers import PoseDeformSolver
 
 METHODS = ("ttp_kp", "ttp_nokp", "ttp_rigid_kp", "ttp_rigid_nokp", "cmr_kp", "cmr_nokp")
@@ -337,17 +337,6 @@ def run_all(runs: list[Run], args: argparse.Namespace) -> list[dict[str, object]
     return sorted(results, key=lambda r: order[r["run"].name])
 
 
-def shaded(verts: torch.Tensor, faces: torch.Tensor, camera: WeakPerspectiveCamera, size: int):
-    """(B, H, W) grey Lambertian render and (B, H, W) mask, for the figures."""
-    ndc = camera.transform_points(verts)
-    fragments = rasterize(ndc, faces, size)
-    normals = vertex_normals(verts, faces) @ camera.rotation.transpose(1, 2)
-    light = torch.tensor([0.3, -0.5, -0.8]) / math.sqrt(0.98)
-    shade = (0.25 + 0.75 * (normals @ light).clamp(min=0))[..., None]  # light towards -z
-    grey = interpolate(fragments, faces, shade)[..., 0, 0]
-    return grey, fragments.foreground
-
-
 def side_view(camera: WeakPerspectiveCamera, degrees: float = 90.0) -> WeakPerspectiveCamera:
     """The camera turned about the object's up axis (+z) by ``degrees``."""
     turn = so3_exp(torch.tensor([0.0, 0.0, math.radians(degrees)])).to(camera.rotation)
@@ -362,8 +351,8 @@ def qualitative_figure(model, template, test, path: Path, count: int = 4) -> Non
     out = model(images)
     renders = model.render(out, images, silhouette=False, texture=True, mirrored=False)
     size = images.shape[-1]
-    grey, mask = shaded(out.vertices, template.faces, out.camera, size)
-    novel, novel_mask = shaded(out.vertices, template.faces, side_view(out.camera), size)
+    grey, mask = render_shaded(out.vertices, template.faces, out.camera, size)
+    novel, novel_mask = render_shaded(out.vertices, template.faces, side_view(out.camera), size)
     columns = ["input", "regressed points", "mesh, solved camera", "textured", "new view"]
     fig, axes = plt.subplots(count, len(columns), figsize=(2.2 * len(columns), 2.2 * count))
     pix = (out.points2d + 1) * size / 2 - 0.5  # NDC to pixel coordinates for plotting
@@ -404,7 +393,7 @@ def basis_figure(model, template, path: Path, modes: int = 4, size: int = 96) ->
     for k in range(modes):
         for j, sign in enumerate((-1.0, 0.0, 1.0)):
             shape = verts + sign * scale[k] * basis[k]
-            grey, mask = shaded(shape[None], template.faces, camera, size)
+            grey, mask = render_shaded(shape[None], template.faces, camera, size)
             axes[k, j].imshow(
                 torch.where(mask[0], grey[0], torch.ones_like(grey[0])), cmap="gray", vmin=0, vmax=1
             )

@@ -62,11 +62,14 @@ PUBLIC = {
         "Fragments",
         "TexturedRender",
         "interpolate",
+        "lambertian",
         "rasterize",
         "render_mirrored_texture",
+        "render_shaded",
         "render_texture",
         "soft_silhouette",
         "vertex_visibility",
+        "visible_vertices",
     ],
     "ttp.losses": [
         "ARAPLoss",
@@ -150,7 +153,6 @@ PUBLIC = {
         "seed_everything",
         "silhouette_sigma",
         "summarize",
-        "visible_vertices",
     ],
     "ttp.data": [
         "CUBKeypoints",

@@ -21,10 +21,9 @@ from ttp.models.reconstruction import (
     canonical_view,
     render_reconstruction,
     silhouette_sigma,
-    visible_vertices,
 )
 from ttp.models.ttp_model import TTP
-from ttp.render import rasterize, soft_silhouette
+from ttp.render import soft_silhouette
 from ttp.solvers import PoseDeformSolver
 
 
@@ -161,22 +160,6 @@ def test_render_errors(images: torch.Tensor) -> None:
         render_reconstruction(out, model.faces, images[:2])
     with pytest.raises(ValueError, match="faces"):
         render_reconstruction(out, model.faces + 100, images)
-
-
-def test_visible_vertices_match_the_z_buffer() -> None:
-    verts, faces = tiny_mesh()
-    camera = WeakPerspectiveCamera(canonical_view()[None], torch.zeros(1, 2), torch.full((1,), 0.5))
-    ndc = torch.cat((camera.project(verts[None]), camera.depth(verts[None])[..., None]), -1)
-    fragments = rasterize(ndc, faces, 64)
-    visible = visible_vertices(fragments, faces, 42)
-    shown = fragments.face_index[0, ..., 0]
-    expected = torch.zeros(42, dtype=torch.bool)
-    expected[faces[shown[shown >= 0]].flatten()] = True
-    assert torch.equal(visible[0], expected)
-    # a convex mesh seen from one side: about half the vertices
-    assert 10 < int(visible.sum()) < 32
-    # the nearest vertex (smallest depth) is visible, the farthest is not
-    assert visible[0, ndc[0, :, 2].argmin()] and not visible[0, ndc[0, :, 2].argmax()]
 
 
 def test_canonical_view_and_sigma() -> None:

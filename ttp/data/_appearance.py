@@ -12,6 +12,8 @@ import math
 import torch
 import torch.nn.functional as F
 
+from ttp.render import lambertian
+
 from .template import CategoryTemplate
 
 #: how many uniforms each part of the appearance takes from a sample's draws
@@ -113,8 +115,7 @@ def shade(albedo: torch.Tensor, normals: torch.Tensor, u: torch.Tensor) -> torch
     )
     light = light / light.norm(dim=-1, keepdim=True)
     ambient = _lerp(u[:, 2:3], 0.3, 0.55)
-    diffuse = (normals * light[:, None]).sum(-1).clamp(min=0)
-    return albedo * (ambient + (1 - ambient) * diffuse)[..., None]
+    return albedo * lambertian(normals, light, ambient)[..., None]
 
 
 def backgrounds(u: torch.Tensor, avoid_hue: torch.Tensor, height: int, width: int) -> torch.Tensor:

@@ -46,7 +46,6 @@ from .reconstruction import (
     canonical_view,
     render_reconstruction,
     silhouette_sigma,
-    visible_vertices,
 )
 from .shape_model import (
     DeformableShapeModel,
@@ -96,5 +95,4 @@ __all__ = [
     "seed_everything",
     "silhouette_sigma",
     "summarize",
-    "visible_vertices",
 ]

@@ -20,11 +20,11 @@ from torch import nn
 from ttp.geometry import WeakPerspectiveCamera, so3_exp
 from ttp.geometry.validation import check_faces, check_tensor
 from ttp.render import (
-    Fragments,
     rasterize,
     render_mirrored_texture,
     render_texture,
     soft_silhouette,
+    visible_vertices,
 )
 
 __all__ = [
@@ -34,7 +34,6 @@ __all__ = [
     "canonical_view",
     "render_reconstruction",
     "silhouette_sigma",
-    "visible_vertices",
 ]
 
 #: the silhouette sharpness of :func:`silhouette_sigma`, in squared pixels: at 128 px it is
@@ -175,41 +174,6 @@ def canonical_view(
     tilt = so3_exp(torch.tensor([math.radians(30.0), 0.0, 0.0], dtype=torch.float64))
     turn = so3_exp(torch.tensor([0.0, 0.0, math.radians(45.0)], dtype=torch.float64))
     return (tilt @ side @ turn).to(dtype=dtype, device=device)
-
-
-def visible_vertices(fragments: Fragments, faces: torch.Tensor, num_verts: int) -> torch.Tensor:
-    """The vertices of the faces the z-buffer shows: TTP's visibility target.
-
-    A vertex is visible when a face it belongs to is the nearest face at some pixel centre
-    (the original code's ``vis_loss``). It costs a scatter over the pixels, against
-    :func:`~ttp.render.vertex_visibility`'s exact test at every vertex; at low render
-    resolutions a face smaller than a pixel may cover no centre, and its vertices count as
-    hidden unless another face shows them.
-
-    Args:
-        fragments: :func:`~ttp.render.rasterize` output (its first layer is used).
-        faces: (F, 3) int64 faces.
-        num_verts: N.
-
-    Returns:
-        (B, N) bool.
-
-    Example:
-        >>> from ttp.render import rasterize
-        >>> verts = torch.tensor([[[-0.9, -0.9, 0.0], [0.9, -0.9, 0.0], [-0.9, 0.9, 0.0],
-        ...                        [0.5, 0.5, 0.0]]])
-        >>> faces = torch.tensor([[0, 1, 2]])
-        >>> visible_vertices(rasterize(verts, faces, 8), faces, 4)
-        tensor([[ True,  True,  True, False]])
-    """
-    face = fragments.face_index[..., 0].flatten(1)  # (B, HW)
-    batch, pixels = face.shape
-    shown = (face >= 0).repeat_interleave(3, dim=1)  # (B, 3 HW)
-    corners = faces.to(face.device)[face.clamp(min=0)].flatten(1)  # (B, 3 HW)
-    rows = torch.arange(batch, device=face.device)[:, None].expand(batch, 3 * pixels)
-    visible = torch.zeros(batch, num_verts, dtype=torch.bool, device=face.device)
-    visible[rows[shown], corners[shown]] = True
-    return visible
 
 
 def render_reconstruction(

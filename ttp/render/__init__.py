@@ -5,9 +5,11 @@ Meshes arrive already projected to NDC (``x`` right, ``y`` down, ``z`` depth, ne
 does it for a weak-perspective camera). A batch of meshes shares one ``faces (F, 3)``; meshes
 with different face sets are rendered one call each. :func:`rasterize` gives the
 z-buffer fragments, :func:`interpolate` carries per-vertex attributes to pixels,
-:func:`soft_silhouette` is the differentiable mask, :func:`vertex_visibility` reads the z-buffer
-at each vertex, and :func:`render_texture` / :func:`render_mirrored_texture` texture a mesh from
-the input image at its regressed 2D points.
+:func:`soft_silhouette` is the differentiable mask, :func:`vertex_visibility` tests the depth
+at each vertex (and :func:`visible_vertices` reads the z-buffer at pixel centres),
+:func:`render_texture` / :func:`render_mirrored_texture` texture a mesh from the input image at
+its regressed 2D points, and :func:`render_shaded` is a grey Lambertian preview
+(:func:`lambertian`, the shading rule the synthetic data use too).
 
 Example:
     >>> import torch
@@ -22,17 +24,21 @@ Example:
 
 from .interpolate import interpolate
 from .rasterize import Fragments, rasterize
+from .shading import lambertian, render_shaded
 from .silhouette import soft_silhouette
 from .texture import TexturedRender, render_mirrored_texture, render_texture
-from .visibility import vertex_visibility
+from .visibility import vertex_visibility, visible_vertices
 
 __all__ = [
     "Fragments",
     "TexturedRender",
     "interpolate",
+    "lambertian",
     "rasterize",
     "render_mirrored_texture",
+    "render_shaded",
     "render_texture",
     "soft_silhouette",
     "vertex_visibility",
+    "visible_vertices",
 ]

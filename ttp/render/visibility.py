@@ -1,4 +1,5 @@
-"""Which vertices the camera sees: an exact depth test at each vertex's own image position."""
+"""Which vertices the camera sees: an exact depth test at each vertex's own image position
+(:func:`vertex_visibility`), and the z-buffer's pixel-centre reading (:func:`visible_vertices`)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ from ._candidates import (
     image_hw,
     renderable_faces,
 )
+from .rasterize import Fragments
 
-__all__ = ["vertex_visibility"]
+__all__ = ["vertex_visibility", "visible_vertices"]
 
 
 def vertex_visibility(
@@ -137,3 +139,38 @@ def _visible(
     hidden = torch.zeros(batch * num_verts, dtype=torch.bool, device=verts.device)
     hidden[vertex[~incident]] = True
     return inside & ~hidden.reshape(batch, num_verts)
+
+
+def visible_vertices(fragments: Fragments, faces: torch.Tensor, num_verts: int) -> torch.Tensor:
+    """The vertices of the faces the z-buffer shows: TTP's visibility target.
+
+    A vertex is visible when a face it belongs to is the nearest face at some pixel centre
+    (the original code's ``vis_loss``). It costs a scatter over the pixels, against
+    :func:`~ttp.render.vertex_visibility`'s exact test at every vertex; at low render
+    resolutions a face smaller than a pixel may cover no centre, and its vertices count as
+    hidden unless another face shows them.
+
+    Args:
+        fragments: :func:`~ttp.render.rasterize` output (its first layer is used).
+        faces: (F, 3) int64 faces.
+        num_verts: N.
+
+    Returns:
+        (B, N) bool.
+
+    Example:
+        >>> from ttp.render import rasterize
+        >>> verts = torch.tensor([[[-0.9, -0.9, 0.0], [0.9, -0.9, 0.0], [-0.9, 0.9, 0.0],
+        ...                        [0.5, 0.5, 0.0]]])
+        >>> faces = torch.tensor([[0, 1, 2]])
+        >>> visible_vertices(rasterize(verts, faces, 8), faces, 4)
+        tensor([[ True,  True,  True, False]])
+    """
+    face = fragments.face_index[..., 0].flatten(1)  # (B, HW)
+    batch, pixels = face.shape
+    shown = (face >= 0).repeat_interleave(3, dim=1)  # (B, 3 HW)
+    corners = faces.to(face.device)[face.clamp(min=0)].flatten(1)  # (B, 3 HW)
+    rows = torch.arange(batch, device=face.device)[:, None].expand(batch, 3 * pixels)
+    visible = torch.zeros(batch, num_verts, dtype=torch.bool, device=face.device)
+    visible[rows[shown], corners[shown]] = True
+    return visible
