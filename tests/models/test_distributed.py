@@ -21,7 +21,8 @@ import torch.multiprocessing as mp
 from model_builders import keypoint_matrix, tiny_dataset, tiny_model
 
 from ttp.models.objective import LossWeights
-from ttp.models.trainer import TrainConfig, Trainer
+from ttp.models.train_config import TrainConfig
+from ttp.models.trainer import Trainer
 
 KP_FLIP = torch.tensor([1, 0, 2, 4, 3])
 CONFIG = TrainConfig(

@@ -28,7 +28,8 @@ from ttp.models.objective import (
     LossWeights,
     TrainingObjective,
 )
-from ttp.models.trainer import TrainConfig, Trainer
+from ttp.models.train_config import TrainConfig
+from ttp.models.trainer import Trainer
 from ttp.solvers import PoseDeformSolver
 
 KP_FLIP = torch.tensor([1, 0, 2, 4, 3])

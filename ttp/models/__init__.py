@@ -56,7 +56,8 @@ from .shape_model import (
     object_frame_shapes,
     rigid_factorization,
 )
-from .trainer import TrainConfig, Trainer, TrainResult, seed_everything
+from .train_config import TrainConfig
+from .trainer import Trainer, TrainResult, seed_everything
 from .ttp_model import TTP
 
 __all__ = [
