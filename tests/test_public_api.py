@@ -18,6 +18,7 @@ PUBLIC = {
         "axis_angle_to_quaternion",
         "check_choice",
         "check_faces",
+        "check_rotation",
         "check_tensor",
         "check_values",
         "face_areas",

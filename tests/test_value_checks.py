@@ -74,3 +74,28 @@ def _arap_verts() -> torch.Tensor:
 def test_bad_values_are_named(label, call, name):
     with pytest.raises(ValueError, match=rf"^{name}: expected"):
         call()
+
+
+def test_the_empty_batch_rule() -> None:
+    """B = 0: empty per-sample outputs, losses 0, metric means an error (docs/conventions)."""
+    from ttp.losses import cycle_loss, mask_loss
+    from ttp.metrics import aligned_vertex_error, keypoint_pck, mask_iou, rotation_error
+    from ttp.render import rasterize
+    from ttp.solvers import PoseDeformSolver
+
+    masks = torch.zeros(0, 8, 8)
+    points = torch.zeros(0, 10, 2)
+    assert mask_loss(masks, masks).item() == 0.0 and cycle_loss(points, points).item() == 0.0
+    assert mask_loss(masks, masks, reduction="none").shape == (0,)
+    assert mask_iou(masks, masks, reduction="none").shape == (0,)
+    assert rotation_error(torch.zeros(0, 3, 3), torch.zeros(0, 3, 3)).shape == (0,)
+    assert aligned_vertex_error(torch.zeros(0, 10, 3), torch.zeros(0, 10, 3)).shape == (0,)
+    assert rasterize(torch.zeros(0, 3, 3), torch.tensor([[0, 1, 2]]), 8).foreground.shape == (
+        0, 8, 8,
+    )  # fmt: skip
+    out = PoseDeformSolver()(points, torch.randn(10, 3), torch.randn(2, 10, 3))
+    assert out.coefficients.shape == (0, 2) and out.converged.shape == (0,)
+    with pytest.raises(ValueError, match="B = 0"):
+        mask_iou(masks, masks)
+    with pytest.raises(ValueError, match="visibility"):
+        keypoint_pck(points, points, torch.ones(0, 10), torch.ones(0))

@@ -102,12 +102,13 @@ def test_project_depth_transform_against_numpy(dtype, tol, device, generator):
 
 
 def test_non_orthonormal_matrix_follows_the_same_formula(generator):
-    # the camera is linear in R; nothing in it assumes orthonormality
+    # the camera is linear in R; nothing in it assumes orthonormality (check=False allows it)
     R = torch.randn(2, 3, 3, generator=generator, dtype=torch.float64)
     cam = WeakPerspectiveCamera(
         R,
         torch.randn(2, 2, generator=generator, dtype=torch.float64),
         torch.tensor([0.7, -1.3], dtype=torch.float64),
+        check=False,
     )
     X = random_points(2, 5, generator=generator)
     u_ref, d_ref = numpy_reference(cam, X)
@@ -639,3 +640,27 @@ def test_from_view_azimuth_and_elevation():
     depth = cam.depth(axes)
     assert depth[2, 2] < -0.99  # +z points at the camera from above: nearest
     assert WeakPerspectiveCamera.from_view(30.0).rotation.dtype == torch.get_default_dtype()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("rotation", torch.diag(torch.tensor([1.0, 1.0, -1.0]))[None], "reflection"),
+        ("rotation", 2 * torch.eye(3)[None], "orthonormal"),
+        ("rotation", torch.full((1, 3, 3), float("nan")), "finite"),
+        ("translation", torch.tensor([[0.0, float("inf")]]), "finite"),
+        ("scale", torch.tensor([0.0]), "positive"),
+        ("scale", torch.tensor([-1.0]), "positive"),
+        ("scale", torch.tensor([float("nan")]), "finite"),
+    ],
+)
+def test_camera_values_are_checked(field, value, message):
+    parts = {
+        "rotation": torch.eye(3)[None],
+        "translation": torch.zeros(1, 2),
+        "scale": torch.ones(1),
+    }
+    parts[field] = value
+    with pytest.raises(ValueError, match=f"{field}: expected.*{message}"):
+        WeakPerspectiveCamera(**parts)
+    WeakPerspectiveCamera(**parts, check=False)  # the library's own cameras skip the check

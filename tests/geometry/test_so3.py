@@ -988,3 +988,45 @@ def test_property_geodesic_distance_is_a_metric(q1, q2, q3):
     assert d13 <= d12 + d23 + 1e-12
     ref = (Rotation.from_matrix(R1.numpy()).inv() * Rotation.from_matrix(R2.numpy())).magnitude()
     assert d12.item() == pytest.approx(ref, abs=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# rotation validity at the entry of the functions that need a rotation
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_functions_needing_a_rotation_refuse_reflections_and_non_rotations(dtype):
+    from ttp.geometry import geodesic_distance, matrix_to_axis_angle, matrix_to_quaternion
+
+    rotation = so3_exp(torch.tensor([[0.3, -0.2, 2.9]], dtype=dtype))
+    reflection = rotation * torch.tensor([1.0, 1.0, -1.0], dtype=dtype)
+    stretched = 1.01 * rotation
+    nan = torch.full((1, 3, 3), float("nan"), dtype=dtype)
+    functions = {
+        "so3_log": lambda r: so3_log(r),
+        "matrix_to_axis_angle": lambda r: matrix_to_axis_angle(r),
+        "matrix_to_quaternion": lambda r: matrix_to_quaternion(r),
+        "geodesic_distance": lambda r: geodesic_distance(r, rotation),
+    }
+    for function in functions.values():
+        for bad, message in (
+            (reflection, "reflection"),
+            (stretched, "orthonormal"),
+            (nan, "finite"),
+        ):
+            with pytest.raises(ValueError, match=message):
+                function(bad)
+        function(rotation)  # a rotation passes
+    # so3_log of a reflection without the check is the silent wrong answer the check prevents
+    assert not torch.allclose(so3_exp(so3_log(reflection, check=False)), reflection, atol=1e-3)
+
+
+def test_rotation_check_tolerates_rounding_of_float32_rotations_in_float64():
+    g = torch.Generator().manual_seed(0)
+    rotation = so3_exp(torch.randn(1000, 3, generator=g))  # float32
+    composed = rotation
+    for _ in range(20):  # rounding accumulated over a chain of products
+        composed = composed @ rotation
+    so3_log(composed)
+    so3_log(composed.double())
+    assert torch.isfinite(so3_log(composed.double())).all()

@@ -127,7 +127,7 @@ def camera_from_batch(batch: dict[str, torch.Tensor]) -> WeakPerspectiveCamera:
     rotation, translation, scale = batch["rotation"], batch["translation"], batch["scale"]
     if rotation.ndim == 2:
         rotation, translation, scale = rotation[None], translation[None], scale.reshape(1)
-    return WeakPerspectiveCamera(rotation, translation, scale)
+    return WeakPerspectiveCamera(rotation, translation, scale, check=False)
 
 
 def _sample_seed(seed: int, split: str, index: int) -> int:
@@ -384,7 +384,7 @@ class SyntheticCategory(torch.utils.data.Dataset):
         size = self.image_size
         drawn = self._parameters(indices)
         verts, rotation = drawn["vertices"], drawn["rotation"]
-        camera = WeakPerspectiveCamera(rotation, drawn["translation"], drawn["scale"])
+        camera = WeakPerspectiveCamera(rotation, drawn["translation"], drawn["scale"], check=False)
         ndc = camera.transform_points(verts)
         fragments = rasterize(ndc, t.faces, size)
         # the image bounds are NDC [-1, 1] whatever the size, which only sets the bins of the

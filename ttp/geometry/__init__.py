@@ -53,6 +53,7 @@ from .validation import (
     as_dtype_of,
     check_choice,
     check_faces,
+    check_rotation,
     check_tensor,
     check_values,
 )
@@ -67,6 +68,7 @@ __all__ = [
     "axis_angle_to_quaternion",
     "check_choice",
     "check_faces",
+    "check_rotation",
     "check_tensor",
     "check_values",
     "face_areas",

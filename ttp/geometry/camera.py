@@ -10,12 +10,12 @@ NDC in [-1, 1] (x right, y down); the camera looks along +z, so smaller depth is
 from __future__ import annotations
 
 import numbers
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
 from .conversions import matrix_to_quaternion, quaternion_to_matrix
-from .validation import check_tensor
+from .validation import check_rotation, check_tensor, check_values
 
 __all__ = ["WeakPerspectiveCamera"]
 
@@ -30,12 +30,18 @@ class WeakPerspectiveCamera:
     Args:
         rotation: (B, 3, 3) object-to-camera rotations.
         translation: (B, 2) image-plane translations, NDC.
-        scale: (B,) scales (positive for a camera in front of the object); a Python or numpy
-            number, a 0-d tensor or a (B, 1) tensor is accepted and stored as (B,).
+        scale: (B,) positive scales; a Python or numpy number, a 0-d tensor or a (B, 1)
+            tensor is accepted and stored as (B,).
+        check: check the values (keyword only): finite translations, positive finite scales,
+            rotations that are rotations (:func:`~ttp.geometry.check_rotation`). A few
+            reductions; the library's own cameras (from solvers, :meth:`mirror`, indexing)
+            skip it with ``check=False``.
 
     Raises:
         ShapeError: the shapes do not match ``(B, 3, 3)``, ``(B, 2)``, ``(B,)`` with one B.
         TypeError: non-tensors, non-floating dtypes, or mixed dtypes or devices.
+        ValueError: with ``check``, a value that is not finite, a scale that is not positive
+            or a rotation that is not one.
 
     Example:
         >>> cam = WeakPerspectiveCamera(torch.eye(3)[None], torch.zeros(1, 2), torch.ones(1))
@@ -48,6 +54,7 @@ class WeakPerspectiveCamera:
     rotation: torch.Tensor
     translation: torch.Tensor
     scale: torch.Tensor
+    check: bool = field(default=True, repr=False, compare=False, kw_only=True)
 
     def __post_init__(self) -> None:
         sizes = check_tensor(self.rotation, "rotation", ("B", 3, 3))
@@ -68,6 +75,10 @@ class WeakPerspectiveCamera:
                     f"{name}: expected dtype {self.rotation.dtype} on {self.rotation.device} "
                     f"like rotation, got {t.dtype} on {t.device}"
                 )
+        if self.check:
+            check_values(self.translation, "translation")
+            check_values(self.scale, "scale", positive=True)
+            check_rotation(self.rotation, "rotation")
 
     @property
     def batch_size(self) -> int:
@@ -137,7 +148,7 @@ class WeakPerspectiveCamera:
                 raise IndexError(f"index: {index} out of range for {self.batch_size} cameras")
             index = slice(int(index) % self.batch_size, int(index) % self.batch_size + 1)
         return WeakPerspectiveCamera(
-            self.rotation[index], self.translation[index], self.scale[index]
+            self.rotation[index], self.translation[index], self.scale[index], check=False
         )
 
     @classmethod
@@ -247,7 +258,7 @@ class WeakPerspectiveCamera:
         """
         p = self.rotation.new_tensor(_MIRROR)
         rotation = p[:, None] * self.rotation * p[None, :]
-        return WeakPerspectiveCamera(rotation, self.translation * p[:2], self.scale)
+        return WeakPerspectiveCamera(rotation, self.translation * p[:2], self.scale, check=False)
 
     def to_packed(self) -> torch.Tensor:
         """The 7-number form of older code (CMR, TTP): (scale, tx, ty, qw, qx, qy, qz).
@@ -279,7 +290,7 @@ class WeakPerspectiveCamera:
     def detach(self) -> WeakPerspectiveCamera:
         """The same cameras, detached from the autograd graph."""
         return WeakPerspectiveCamera(
-            self.rotation.detach(), self.translation.detach(), self.scale.detach()
+            self.rotation.detach(), self.translation.detach(), self.scale.detach(), check=False
         )
 
     def to(
@@ -290,4 +301,5 @@ class WeakPerspectiveCamera:
             self.rotation.to(device=device, dtype=dtype),
             self.translation.to(device=device, dtype=dtype),
             self.scale.to(device=device, dtype=dtype),
+            check=False,
         )

@@ -13,7 +13,7 @@ import torch
 
 from ._series import ASIN_OVER, COS_HALF, SIN_HALF_OVER_THETA, safe_norm
 from .so3 import so3_exp, so3_log
-from .validation import check_tensor
+from .validation import check_rotation, check_tensor
 
 __all__ = [
     "axis_angle_to_matrix",
@@ -82,7 +82,7 @@ def quaternion_to_matrix(quaternion: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, dim=-2)
 
 
-def matrix_to_quaternion(matrix: torch.Tensor) -> torch.Tensor:
+def matrix_to_quaternion(matrix: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     r"""Rotation matrices to unit quaternions (w, x, y, z) with ``w >= 0``.
 
     Shepperd's method: of the four quantities :math:`4w^2, 4x^2, 4y^2, 4z^2`, each a linear
@@ -91,9 +91,14 @@ def matrix_to_quaternion(matrix: torch.Tensor) -> torch.Tensor:
 
     Args:
         matrix: (..., 3, 3) rotation matrices.
+        check: refuse matrices that are not rotations (:func:`~ttp.geometry.check_rotation`);
+            False skips the check.
 
     Returns:
         (..., 4) unit quaternions, scalar first, standardised to ``w >= 0``.
+
+    Raises:
+        ValueError: with ``check``, a matrix that is not a rotation.
 
     Note:
         At a rotation by pi (``w = 0``) the sign of the vector part is that of the largest
@@ -105,6 +110,8 @@ def matrix_to_quaternion(matrix: torch.Tensor) -> torch.Tensor:
         tensor([1., 0., 0., 0.])
     """
     check_tensor(matrix, "matrix", (..., 3, 3))
+    if check:
+        check_rotation(matrix, "matrix")
     m = matrix
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     d21, d02, d10 = (
@@ -207,15 +214,18 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     return so3_exp(axis_angle)
 
 
-def matrix_to_axis_angle(matrix: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices (..., 3, 3) to axis-angle vectors (..., 3); same as :func:`so3_log`.
+def matrix_to_axis_angle(matrix: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) to axis-angle vectors (..., 3); same as :func:`so3_log`
+    (``check`` as there).
 
     Example:
         >>> matrix_to_axis_angle(torch.eye(3))
         tensor([0., 0., 0.])
     """
     check_tensor(matrix, "matrix", (..., 3, 3))
-    return so3_log(matrix)
+    if check:
+        check_rotation(matrix, "matrix")
+    return so3_log(matrix, check=False)
 
 
 def rotation_6d_to_matrix(rotation_6d: torch.Tensor) -> torch.Tensor:

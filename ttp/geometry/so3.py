@@ -19,7 +19,7 @@ from ._series import (
     THETA_MINUS_SIN_OVER_THETA3,
     safe_norm,
 )
-from .validation import ShapeError, check_tensor
+from .validation import ShapeError, check_rotation, check_tensor
 
 __all__ = [
     "geodesic_distance",
@@ -143,7 +143,7 @@ def so3_exp(axis_angle: torch.Tensor) -> torch.Tensor:
     return _combine(axis_angle, 1.0 - b * x, a, b)
 
 
-def so3_log(rotation: torch.Tensor) -> torch.Tensor:
+def so3_log(rotation: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     r"""The logarithm map: rotation matrices to axis-angle vectors with angle in [0, pi].
 
     With :math:`c = (\operatorname{tr}R - 1)/2 = \cos\theta` and
@@ -163,9 +163,16 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
 
     Args:
         rotation: (..., 3, 3) rotation matrices.
+        check: refuse matrices that are not rotations (:func:`~ttp.geometry.check_rotation`:
+            not finite, not orthonormal within ``max(10 sqrt(eps), 1e-4)``, or reflections,
+            whose "logarithm" would be NaN or a wrong rotation); False skips the check (two
+            reductions), e.g. to study the gradient off the manifold.
 
     Returns:
         (..., 3) axis-angle vectors, norm in [0, pi].
+
+    Raises:
+        ValueError: with ``check``, a matrix that is not a rotation.
 
     Note:
         At :math:`\theta = 0` it returns zero with gradient ``vee`` (exact). At
@@ -185,6 +192,8 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
         True
     """
     check_tensor(rotation, "rotation", (..., 3, 3))
+    if check:
+        check_rotation(rotation, "rotation")
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation.reshape(*rotation.shape[:-2], 9).unbind(
         -1
     )
@@ -337,7 +346,9 @@ def _jacobian_inverse(w: torch.Tensor, sign: float) -> torch.Tensor:
     return _combine(w, 1.0 - d * x, torch.full_like(x, -0.5 * sign), d)
 
 
-def geodesic_distance(rotation1: torch.Tensor, rotation2: torch.Tensor) -> torch.Tensor:
+def geodesic_distance(
+    rotation1: torch.Tensor, rotation2: torch.Tensor, *, check: bool = True
+) -> torch.Tensor:
     r"""The angle of the relative rotation :math:`R_1^\top R_2`, in [0, pi] radians.
 
     .. math::
@@ -350,9 +361,14 @@ def geodesic_distance(rotation1: torch.Tensor, rotation2: torch.Tensor) -> torch
     Args:
         rotation1: (..., 3, 3) rotation matrices.
         rotation2: (..., 3, 3) rotation matrices, broadcastable against ``rotation1``.
+        check: refuse matrices that are not rotations (:func:`~ttp.geometry.check_rotation`);
+            False skips the check.
 
     Returns:
         (...,) angles in radians.
+
+    Raises:
+        ValueError: with ``check``, a matrix that is not a rotation.
 
     Note:
         The distance is not differentiable where it is 0 or pi (like :math:`|x|`); there the
@@ -376,6 +392,9 @@ def geodesic_distance(rotation1: torch.Tensor, rotation2: torch.Tensor) -> torch
             f"rotation2: expected batch dimensions broadcastable with rotation1's "
             f"{tuple(rotation1.shape[:-2])}, got {tuple(rotation2.shape[:-2])}"
         ) from None
+    if check:
+        check_rotation(rotation1, "rotation1")
+        check_rotation(rotation2, "rotation2")
     relative = rotation1.transpose(-1, -2) @ rotation2
     v = _vee(relative)
     c = 0.5 * (relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)

@@ -15,9 +15,11 @@ __all__ = [
     "as_dtype_of",
     "check_choice",
     "check_faces",
+    "check_rotation",
     "check_tensor",
     "check_values",
     "format_shape",
+    "rotation_tolerance",
 ]
 
 
@@ -184,6 +186,56 @@ def check_values(
     if positive and bool((tensor <= 0).any()):
         raise ValueError(
             f"{name}: expected positive values, got a smallest value of {float(tensor.min())}"
+        )
+
+
+def rotation_tolerance(dtype: torch.dtype) -> float:
+    """How far from a rotation :func:`check_rotation` lets a matrix be by default:
+    ``max(10 sqrt(eps), 1e-4)`` in the largest entry of :math:`R^T R - I` (3.5e-3 in float32,
+    1e-4 in float64, so that rotations composed in float32 and cast to float64 pass: twenty
+    float32 products drift by about 2e-5)."""
+    return max(10 * torch.finfo(dtype).eps ** 0.5, 1e-4)
+
+
+def check_rotation(rotation: torch.Tensor, name: str, *, tolerance: float | None = None) -> None:
+    r"""Raise a :class:`ValueError` naming ``name`` unless every matrix is a rotation:
+    finite, orthonormal (:math:`\max |R^\top R - I| \le` ``tolerance``) and of determinant
+    +1 (not a reflection).
+
+    Two reductions (a matrix product and a determinant over the batch): cheap at the entry
+    of a function, not meant for inner loops.
+
+    Args:
+        rotation: (..., 3, 3) floating matrices (the shape checked already).
+        name: the argument's name, for the message.
+        tolerance: the largest allowed entry of :math:`|R^\top R - I|`; None for
+            ``max(10 sqrt(eps), 1e-4)`` of the dtype (3.5e-3 in float32, 1e-4 in float64).
+
+    Example:
+        >>> check_rotation(torch.eye(3), "rotation")
+        >>> check_rotation(torch.diag(torch.tensor([1.0, 1.0, -1.0])), "rotation")
+        Traceback (most recent call last):
+        ...
+        ValueError: rotation: expected rotation matrices (det +1), got 1 with det -1 (a reflection)
+    """
+    if rotation.numel() == 0:
+        return
+    check_values(rotation, name)
+    tol = rotation_tolerance(rotation.dtype) if tolerance is None else tolerance
+    if rotation.dtype in (torch.float16, torch.bfloat16):  # det has no half kernels on the CPU
+        rotation = rotation.float()
+    eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
+    error = (rotation.transpose(-1, -2) @ rotation - eye).abs().amax((-1, -2))
+    if bool((error > tol).any()):
+        raise ValueError(
+            f"{name}: expected rotation matrices (orthonormal), got {int((error > tol).sum())} "
+            f"with |R^T R - I| up to {float(error.max()):.3g} (tolerance {tol:.3g})"
+        )
+    reflections = torch.linalg.det(rotation) < 0
+    if bool(reflections.any()):
+        raise ValueError(
+            f"{name}: expected rotation matrices (det +1), got {int(reflections.sum())} with "
+            "det -1 (a reflection)"
         )
 
 

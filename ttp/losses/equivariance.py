@@ -366,6 +366,8 @@ def camera_flip_loss(
     )
     check_reduction(reduction)
     batch = rotation.shape[0]
-    camera = WeakPerspectiveCamera(rotation, rotation.new_zeros(batch, 2), rotation.new_ones(batch))
+    camera = WeakPerspectiveCamera(
+        rotation, rotation.new_zeros(batch, 2), rotation.new_ones(batch), check=False
+    )
     values = geodesic_distance(rotation_flipped, camera.mirror().rotation)
     return reduce_loss(values, reduction)

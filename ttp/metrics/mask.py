@@ -69,4 +69,6 @@ def mask_iou(silhouette: torch.Tensor, mask: torch.Tensor, reduction: str = "mea
     empty = union <= 0
     safe_union = torch.where(empty, torch.ones_like(union), union)
     iou = torch.where(empty, torch.ones_like(union), intersection / safe_union)  # (B,)
+    if reduction == "mean" and iou.numel() == 0:
+        raise ValueError("silhouette: expected at least one image for the mean IoU, got B = 0")
     return iou.mean() if reduction == "mean" else iou

@@ -188,6 +188,7 @@ def _concat_cameras(a: WeakPerspectiveCamera, b: WeakPerspectiveCamera) -> WeakP
         torch.cat((a.rotation, b.rotation)),
         torch.cat((a.translation, b.translation)),
         torch.cat((a.scale, b.scale)),
+        check=False,
     )
 
 

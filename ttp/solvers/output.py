@@ -44,4 +44,4 @@ class SolverOutput:
     @property
     def camera(self) -> WeakPerspectiveCamera:
         """The solved cameras as a :class:`~ttp.geometry.WeakPerspectiveCamera`."""
-        return WeakPerspectiveCamera(self.rotation, self.translation, self.scale)
+        return WeakPerspectiveCamera(self.rotation, self.translation, self.scale, check=False)

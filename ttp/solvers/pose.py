@@ -92,7 +92,7 @@ class PoseSolver(nn.Module):
         data = prepare(points2d, template, None, visibility, 0.0, check_values=self.check_values)
         data, valid = solvable(data)
         out = solve(data, self.options)
-        camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
+        camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale, check=False)
         points = data.deform(out.coefficients)
         projected = camera.project(points)
         cost = data.objective(projected, out.coefficients)

@@ -144,7 +144,7 @@ class PoseDeformSolver(nn.Module):
                 iterations = iterations + out.iterations
             converged = out.converged
         vertices = data.deform(c)
-        camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale)
+        camera = WeakPerspectiveCamera(out.rotation, out.translation, out.scale, check=False)
         projected = camera.project(vertices)
         cost = data.objective(projected, c)
         return SolverOutput(

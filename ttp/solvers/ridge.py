@@ -87,9 +87,7 @@ class RidgeDeformSolver(nn.Module):
                 f"got {camera.rotation.device}"
             )
         if camera.rotation.dtype != points2d.dtype:  # cast like the other inputs
-            camera = WeakPerspectiveCamera(
-                *(x.to(points2d.dtype) for x in (camera.rotation, camera.translation, camera.scale))
-            )
+            camera = camera.to(dtype=points2d.dtype)
         data, valid = solvable(data)
         c = ridge_coefficients(data, camera.rotation, camera.translation, camera.scale)
         vertices = data.deform(c)
