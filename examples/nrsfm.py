@@ -32,6 +32,7 @@ import argparse
 import json
 import math
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -97,15 +98,22 @@ def parse_args() -> argparse.Namespace:
 
 def load_sequence(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """W (2F x P) and S (3F x P) or None, from a .mat or .npz file."""
-    if path.suffix == ".npz":
-        with np.load(path) as data:
-            fields = {k: data[k] for k in data.files}
-    elif path.suffix == ".mat":
-        import scipy.io
-
-        fields = scipy.io.loadmat(path)
-    else:
+    if path.suffix not in (".npz", ".mat"):
         raise SystemExit(f"input: expected a .mat or .npz file, got {path}")
+    if not path.is_file():
+        raise SystemExit(f"input: no file at {path}")
+    if path.suffix == ".npz" and not zipfile.is_zipfile(path):
+        raise SystemExit(f"input: {path} is not a .npz archive (not a zip file)")
+    try:
+        if path.suffix == ".npz":
+            with np.load(path) as data:
+                fields = {k: data[k] for k in data.files}
+        else:
+            import scipy.io
+
+            fields = scipy.io.loadmat(path)
+    except Exception as error:  # numpy, zipfile and scipy raise many kinds on a corrupt file
+        raise SystemExit(f"input: {path} is not a readable {path.suffix} file ({error})") from None
     if "W" not in fields:
         raise SystemExit(f"input: {path} has no field W (2F x P tracks)")
     return np.asarray(fields["W"], dtype=np.float64), (

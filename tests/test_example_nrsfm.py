@@ -92,6 +92,14 @@ def test_npz_input_and_bad_input(tmp_path: Path) -> None:
     (tmp_path / "bad.txt").write_text("W")
     bad = _run(str(tmp_path / "bad.txt"))
     assert bad.returncode != 0 and ".mat or .npz" in bad.stderr
+    # corrupt or truncated inputs: one line naming the file, no traceback
+    (tmp_path / "garbage.npz").write_bytes(b"not a zip")
+    (tmp_path / "truncated.npz").write_bytes((tmp_path / "tracks.npz").read_bytes()[:200])
+    (tmp_path / "garbage.mat").write_bytes(b"MATLAB 5.0 MAT-file garbage")
+    for name in ("garbage.npz", "truncated.npz", "garbage.mat"):
+        bad = _run(str(tmp_path / name))
+        assert bad.returncode != 0 and name in bad.stderr, bad.stderr
+        assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
 def test_out_writes_exactly_the_path_it_prints(tmp_path: Path) -> None:

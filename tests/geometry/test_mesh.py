@@ -928,3 +928,10 @@ def test_is_closed_on_templates(shared_data) -> None:
         for f in (faces, faces[1:]):
             mesh = trimesh.Trimesh(verts.numpy(), f.numpy(), process=False)
             assert is_closed(f) == (mesh.is_watertight and mesh.is_winding_consistent), name
+
+
+def test_load_mesh_names_a_corrupt_file(tmp_path):
+    path = tmp_path / "bad.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nf 1 2 x\n")
+    with pytest.raises(ValueError, match=r"bad\.obj"):
+        load_mesh(path)

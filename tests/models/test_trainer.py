@@ -361,6 +361,14 @@ def test_resume_refuses_another_config(data, tmp_path) -> None:
     assert _trainer(data, _config(steps=2, log_every=2), tmp_path).fit().resumed_from == 2
 
 
+def test_a_corrupt_checkpoint_is_one_clear_error(data, tmp_path) -> None:
+    _trainer(data, _config(steps=2), tmp_path).fit()
+    checkpoint = tmp_path / "checkpoint.pt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:300])  # truncated
+    with pytest.raises(ValueError, match=r"checkpoint\.pt: not a readable checkpoint"):
+        _trainer(data, _config(steps=2), tmp_path).fit()
+
+
 def test_batches_cover_each_epoch_once(data) -> None:
     trainer = _trainer(data, _config())
     epoch0 = trainer.batch_indices(0) + trainer.batch_indices(1)

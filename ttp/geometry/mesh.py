@@ -65,14 +65,17 @@ def load_mesh(
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: the file holds no triangle mesh.
+        ValueError: the file cannot be read as a mesh, or holds no triangle mesh.
     """
     import trimesh
 
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"path: no mesh file at {path!r}")
-    mesh = trimesh.load(path, force="mesh", process=False, maintain_order=True)
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False, maintain_order=True)
+    except Exception as error:  # trimesh and numpy raise many kinds on a corrupt file
+        raise ValueError(f"path: {path!r} is not a readable mesh ({error})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"path: {path!r} holds no triangle mesh")
     verts = torch.as_tensor(mesh.vertices, dtype=dtype, device=device)

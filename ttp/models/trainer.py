@@ -317,7 +317,13 @@ class Trainer:
         path = self.checkpoint_path
         if path is None or not path.is_file():
             return False
-        state = torch.load(path, map_location=self.device, weights_only=True)
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=True)
+        except Exception as error:  # truncated or foreign files fail in zipfile or the unpickler
+            raise ValueError(
+                f"{path}: not a readable checkpoint ({type(error).__name__}); delete it to "
+                "train from the start"
+            ) from None
         self.load_state_dict(state)
         if self.rank == 0:
             self._truncate_log(self.step)
