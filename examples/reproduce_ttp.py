@@ -56,8 +56,9 @@ import matplotlib.pyplot as plt
 import torch
 from tqdm.auto import tqdm
 
-from ttp.data import SyntheticCategory, bird_template, load_template
+from ttp.data import SyntheticCategory, bird_template, camera_from_batch, load_template
 from ttp.geometry import WeakPerspectiveCamera, save_mesh, so3_exp
+from ttp.metrics import aligned_vertex_error
 from ttp.models import (
     METRICS,
     TTP,
@@ -488,6 +489,18 @@ def results_markdown(report: dict) -> str:
     if report["basis"]:
         title = "Table 3: size of the deformation basis (keypoints on)"
         lines += metric_table(title, ["K"], report["basis"])
+    if report.get("shape"):
+        lines += ["## Table 4: where the shape error comes from (`ttp_kp`)", ""]
+        lines += ["| solve | vertex error |", "|---|---|"]
+        lines += [f"| {k} | {v['vertex_error']:.4f} |" for k, v in report["shape"].items()]
+        lines += [
+            "",
+            "The model's solver with its learned basis or the generator's true bend modes, on "
+            "its regressed points or on the exact projections of the true shapes (visible "
+            "vertices): a basis that cannot express the bends shows in the fourth row, points "
+            "too inaccurate to carry them in the fifth.",
+            "",
+        ]
     lines += ["## Training time (seconds)", ""]
     lines += [f"- {name}: {seconds:.0f}" for name, seconds in report["seconds"].items()]
     return "\n".join(lines) + "\n"
@@ -521,6 +534,45 @@ def solver_table(model, test, template) -> dict[str, dict]:
     return rows
 
 
+@torch.no_grad()
+def shape_table(model, test, template) -> dict[str, dict]:
+    """Table 4: where the trained ``ttp_kp``'s shape error comes from (aligned vertex error,
+    test split). The same solve (the model's solver) with its learned basis or the generator's
+    true bend modes, on its regressed points or on the exact projections of the true shapes
+    (the visible vertices): the basis's reach against the points' accuracy."""
+    batch = test.batch(list(range(len(test))))
+    truth = batch["vertices"]
+    unit = float(template.verts.square().sum(-1).mean().sqrt())
+    points, visibility = model.regress(batch["image"])
+    exact = camera_from_batch(batch).project(truth)
+    seen = batch["vertex_visibility"].to(exact.dtype)
+
+    def error(verts: torch.Tensor) -> float:
+        return float(aligned_vertex_error(verts, truth, unit).mean())
+
+    def solved(basis, template_verts, pts, weights) -> float:
+        return error(model.solver(pts, template_verts, basis, weights).vertices)
+
+    flat = template.verts.expand_as(truth).contiguous()
+    learned = model.template.expand_as(truth).contiguous()
+    return {
+        "initial template, undeformed": {"vertex_error": error(flat)},
+        "learned template, undeformed": {"vertex_error": error(learned)},
+        "learned basis, regressed points (the model)": {
+            "vertex_error": solved(model.basis, model.template, points, visibility)
+        },
+        "learned basis, exact projections": {
+            "vertex_error": solved(model.basis, model.template, exact, seen)
+        },
+        "true modes, regressed points": {
+            "vertex_error": solved(template.modes, template.verts, points, visibility)
+        },
+        "true modes, exact projections": {
+            "vertex_error": solved(template.modes, template.verts, exact, seen)
+        },
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     start = time.perf_counter()
@@ -529,7 +581,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = plan_runs(args)
     results = run_all(runs, args)
 
-    report: dict = {"methods": {}, "iterations": {}, "basis": {}, "seconds": {}}
+    report: dict = {"methods": {}, "iterations": {}, "basis": {}, "shape": {}, "seconds": {}}
     by_name = {r["run"].name: r for r in results}
     for result in results:
         run = result["run"]
@@ -543,6 +595,8 @@ def main(argv: list[str] | None = None) -> int:
             report["basis"][str(k)] = summarize(by_name[name]["values"])
         main_model = load_model(by_name["ttp_kp"]["run"], template, args)
         report["iterations"] = solver_table(main_model, test, template)
+        if main_model.num_basis:
+            report["shape"] = shape_table(main_model, test, template)
 
     summary = (
         f"{len(template.verts)}-vertex template, {args.image_size} px, {args.train_size} training "

@@ -56,6 +56,11 @@ def test_reproduce_ttp_tiny(tmp_path: Path) -> None:
     assert sorted(report["basis"]) == ["0", "2", "4"]
     assert report["basis"]["4"] == report["methods"]["ttp_kp"]
     assert report["basis"]["0"] == report["methods"]["ttp_rigid_kp"]
+    # Table 4's "the model" row is Table 1's vertex error, solved again
+    shape = report["shape"]
+    assert len(shape) == 6 and all(0 < row["vertex_error"] < 1 for row in shape.values())
+    model_row = shape["learned basis, regressed points (the model)"]["vertex_error"]
+    assert abs(model_row - report["methods"]["ttp_kp"]["vertex_error"]) < 1e-4
     assert "ttp_kp_basis2" in report["seconds"] and "ttp_kp_basis4" not in report["seconds"]
     assert report["mode"] == "tiny" and report["seed"] == 0 and report["wall_seconds"] > 0
     results = (out / "results.md").read_text()
