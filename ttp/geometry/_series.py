@@ -68,7 +68,10 @@ class SeriesFunction:
         thr = self.threshold(x.dtype)
         small = x < thr
         safe = torch.where(small, torch.full_like(x, thr), x)
-        return torch.where(small, self.series(x), self.closed_form(safe))
+        # each branch sees only inputs it is taken for: a series of a huge x overflows, and
+        # where's zero-weighted gradient of inf is NaN
+        near = torch.where(small, x, torch.zeros_like(x))
+        return torch.where(small, self.series(near), self.closed_form(safe))
 
 
 def _sqrt(x: torch.Tensor) -> torch.Tensor:

@@ -168,8 +168,9 @@ def solvable(data: Correspondences) -> tuple[Correspondences, torch.Tensor]:
     bound = torch.finfo(points2d.dtype).max ** 0.25
 
     def within(x: torch.Tensor, batched: bool) -> torch.Tensor:
-        if x.numel() == 0:
-            return torch.ones((), dtype=torch.bool, device=x.device)
+        if x.numel() == 0:  # (B,) for a batched input, even B = 0 or K = 0
+            shape = (x.shape[0],) if batched else ()
+            return torch.ones(shape, dtype=torch.bool, device=x.device)
         if batched:  # one flag per sample
             return x.abs().amax(dim=tuple(range(1, x.ndim))) <= bound
         return x.abs().amax() <= bound
