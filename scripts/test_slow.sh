@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The tests marked slow (the scipy multi-start references of the solver, the CUB example's
-# quick run on the real annotations, ...): about 1.5 minutes more on 2 cores. The default test
+# quick run on the real annotations, the bad-input sweep, SIGKILL-and-resume of the
+# reproduction example, ...): about 3 minutes more on 2 cores. The default test
 # command smoke-runs what they cover at smaller sizes; CI runs these too. Extra arguments go to
 # pytest.
 set -euo pipefail

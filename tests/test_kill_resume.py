@@ -1,0 +1,84 @@
+"""SIGKILL at random points, then resume: the reproduction example (data cache, trainings,
+checkpoints, reports) ends with exactly the metrics of an uninterrupted run. Slow (about a
+minute): scripts/test_slow.sh runs it."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "examples" / "reproduce_ttp.py"
+
+
+def _command(out: Path) -> list[str]:
+    return [
+        sys.executable, str(SCRIPT), "--tiny", "--methods", "ttp_kp", "cmr_kp", "--jobs", "1",
+        "--threads", "1", "--no-figures", "--out", str(out),
+    ]  # fmt: skip
+
+
+def _start(out: Path) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(
+        _command(out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        start_new_session=True, env=env,
+    )  # fmt: skip
+
+
+def _kill(process: subprocess.Popen) -> bool:
+    """SIGKILL the run's process group; whether it was still running."""
+    if process.poll() is not None:
+        return False
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    return True
+
+
+def _checkpoint_being_written(out: Path) -> bool:
+    return any((out / "runs").glob("*/.checkpoint.pt.*.tmp"))
+
+
+@pytest.mark.slow
+def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_metrics(tmp_path):
+    reference_out = tmp_path / "reference"
+    start = time.perf_counter()
+    reference = subprocess.run(_command(reference_out), capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    assert reference.returncode == 0, reference.stderr[-2000:]
+    expected = json.loads((reference_out / "metrics.json").read_text())
+
+    out = tmp_path / "killed"
+    rng = random.Random(0)
+    kills = []
+    # one kill while a checkpoint is being written (between its temporary file and the rename)
+    process = _start(out)
+    deadline = time.perf_counter() + 4 * wall
+    while process.poll() is None and time.perf_counter() < deadline:
+        if _checkpoint_being_written(out):
+            kills.append(("during a checkpoint write", _kill(process)))
+            break
+        time.sleep(0.0005)
+    _kill(process)
+    assert kills and kills[0] == ("during a checkpoint write", True), "no checkpoint write seen"
+    # five more at random times of a run (data generation, training, evaluation, reports)
+    for _ in range(5):
+        process = _start(out)
+        delay = rng.uniform(0.1, 0.9) * wall
+        time.sleep(delay)
+        kills.append((f"after {delay:.1f} s", _kill(process)))
+    assert sum(killed for _, killed in kills) >= 5, kills
+
+    final = subprocess.run(_command(out), capture_output=True, text=True)
+    assert final.returncode == 0, final.stderr[-2000:]
+    found = json.loads((out / "metrics.json").read_text())
+    assert found["methods"] == expected["methods"], kills
+    assert found["basis"] == expected["basis"] and found["iterations"] == expected["iterations"]
