@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from ttp.geometry import keypoint_matrix, normalize_verts
+from ttp.geometry.mesh import split_faces
 
 from .bends import BoundingFrame, smootherstep
 from .cub import CUB_KEYPOINT_FLIP, CUB_KEYPOINT_NAMES
@@ -39,17 +40,7 @@ def _icosphere(subdivisions: int) -> tuple[torch.Tensor, torch.Tensor]:
         edges, inverse = torch.unique(directed.sort(1).values, dim=0, return_inverse=True)
         mid = verts[edges].sum(1) / 2
         mid = mid / mid.norm(dim=1, keepdim=True)
-        ab, bc, ca = (len(verts) + inverse.reshape(-1, 3)).unbind(1)
-        a, b, c = faces.unbind(1)
-        faces = torch.stack(
-            (
-                torch.stack((a, ab, ca), 1),
-                torch.stack((b, bc, ab), 1),
-                torch.stack((c, ca, bc), 1),
-                torch.stack((ab, bc, ca), 1),
-            ),
-            1,
-        ).reshape(-1, 3)
+        faces = split_faces(faces, len(verts) + inverse.reshape(-1, 3))
         verts = torch.cat((verts, mid))
     return verts, faces
 

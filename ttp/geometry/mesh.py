@@ -377,12 +377,36 @@ def loop_subdivide(verts: torch.Tensor, faces: torch.Tensor) -> LoopSubdivision:
     return LoopSubdivision(new_verts, new_faces, weights)
 
 
+def split_faces(faces: torch.Tensor, midpoints: torch.Tensor) -> torch.Tensor:
+    """Each triangle split in four at its edge midpoints (the faces of a 1-to-4 subdivision).
+
+    Args:
+        faces: (F, 3) int64 faces ``(a, b, c)``.
+        midpoints: (F, 3) int64, the vertex index of the midpoint of each face's edges
+            ``(a, b)``, ``(b, c)``, ``(c, a)``.
+
+    Returns:
+        (4F, 3) int64 faces, face ``i``'s four at ``4i .. 4i + 3``: the corner triangles at
+        ``a``, ``b``, ``c`` and the middle one, with the orientation of ``faces``.
+
+    Example:
+        >>> split_faces(torch.tensor([[0, 1, 2]]), torch.tensor([[3, 4, 5]]))
+        tensor([[0, 3, 5],
+                [1, 4, 3],
+                [2, 5, 4],
+                [3, 4, 5]])
+    """
+    a, b, c = faces.unbind(1)
+    ab, bc, ca = midpoints.unbind(1)
+    corners = ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))
+    return torch.stack([torch.stack(t, 1) for t in corners], 1).reshape(-1, 3)
+
+
 def _loop_weights(faces: torch.Tensor, num_verts: int) -> tuple[torch.Tensor, torch.Tensor]:
     device = faces.device
     n = num_verts
     edges, face_edges, counts = _unique_edges(faces)
     num_edges = edges.shape[0]
-    f = faces.shape[0]
 
     # Odd (edge) vertices. Corner k+2 is opposite face edge k.
     opposite = faces.roll(-2, dims=1).reshape(-1)
@@ -436,19 +460,7 @@ def _loop_weights(faces: torch.Tensor, num_verts: int) -> tuple[torch.Tensor, to
         index, torch.cat(vals), (n + num_edges, n), check_invariants=True
     ).coalesce()
 
-    mid = n + face_edges  # (F, 3): midpoint of edge (corner k, corner k+1)
-    a, b, c = faces.unbind(1)
-    ab, bc, ca = mid.unbind(1)
-    new_faces = torch.stack(
-        (
-            torch.stack((a, ab, ca), 1),
-            torch.stack((b, bc, ab), 1),
-            torch.stack((c, ca, bc), 1),
-            torch.stack((ab, bc, ca), 1),
-        ),
-        dim=1,
-    ).reshape(4 * f, 3)
-    return weights, new_faces
+    return weights, split_faces(faces, n + face_edges)
 
 
 def keypoint_matrix(
