@@ -32,12 +32,12 @@ import argparse
 import json
 import math
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ttp.data import load_tracks
 from ttp.geometry import WeakPerspectiveCamera, so3_exp
 from ttp.metrics import nrsfm_error, stack_frames
 from ttp.models import (
@@ -96,31 +96,6 @@ def parse_args() -> argparse.Namespace:
     return args
 
 
-def load_sequence(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """W (2F x P) and S (3F x P) or None, from a .mat or .npz file."""
-    if path.suffix not in (".npz", ".mat"):
-        raise SystemExit(f"input: expected a .mat or .npz file, got {path}")
-    if not path.is_file():
-        raise SystemExit(f"input: no file at {path}")
-    if path.suffix == ".npz" and not zipfile.is_zipfile(path):
-        raise SystemExit(f"input: {path} is not a .npz archive (not a zip file)")
-    try:
-        if path.suffix == ".npz":
-            with np.load(path) as data:
-                fields = {k: data[k] for k in data.files}
-        else:
-            import scipy.io
-
-            fields = scipy.io.loadmat(path)
-    except Exception as error:  # numpy, zipfile and scipy raise many kinds on a corrupt file
-        raise SystemExit(f"input: {path} is not a readable {path.suffix} file ({error})") from None
-    if "W" not in fields:
-        raise SystemExit(f"input: {path} has no field W (2F x P tracks)")
-    return np.asarray(fields["W"], dtype=np.float64), (
-        np.asarray(fields["S"], dtype=np.float64) if "S" in fields else None
-    )
-
-
 def synthetic_sequence(frames: int, points: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """W (2F x P) and S (3F x P): a camera turning 5 degrees per frame about the vertical axis
     views a shape deforming smoothly in a 2-mode gauge-free basis (orthographic, like the
@@ -148,25 +123,20 @@ def synthetic_sequence(frames: int, points: int, seed: int) -> tuple[np.ndarray,
     return W.numpy(), S.numpy()
 
 
-def main() -> None:
-    args = parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+def read_input(args: argparse.Namespace) -> tuple[str, np.ndarray, np.ndarray | None]:
+    """The sequence's name, W (2F x P) and S (3F x P) or None: from --input, or synthetic."""
     if args.input is None:
         W, S = synthetic_sequence(args.frames, args.points, args.seed)
-        name = "synthetic"
-    else:
-        W, S = load_sequence(args.input)
-        name = args.input.stem
+        return "synthetic", W, S
+    try:
+        tracks = load_tracks(args.input)
+    except (OSError, ValueError) as error:
+        raise SystemExit(f"input: {error}") from None
+    return args.input.stem, tracks.W, tracks.S
 
-    W_t = torch.as_tensor(W, dtype=torch.float64)
-    points2d = stack_frames(W_t, 2)  # (F, P, 2)
-    visibility = torch.isfinite(points2d).all(-1).to(torch.float64)
-    points2d, visibility = points2d.to(device), visibility.to(device)
-    frames, n = visibility.shape
-    print(f"{name}: {frames} frames, {n} points, {int((visibility == 0).sum())} missing")
 
+def fit(args: argparse.Namespace, points2d: torch.Tensor, visibility: torch.Tensor):
+    """The fitted model, its history, the final solve and the seconds it all took."""
     start = time.perf_counter()
     model, history = fit_shape_model(
         points2d,
@@ -183,14 +153,27 @@ def main() -> None:
     )
     with torch.no_grad():
         out = model.solve(points2d, visibility)
-    seconds = time.perf_counter() - start
-    shapes = object_frame_shapes(out)
-    shapes_camera = camera_frame_shapes(out)
+    return model, history, out, time.perf_counter() - start
+
+
+def main() -> None:
+    args = parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    name, W, S = read_input(args)
+    points2d = stack_frames(torch.as_tensor(W, dtype=torch.float64), 2)  # (F, P, 2)
+    visibility = torch.isfinite(points2d).all(-1).to(torch.float64)
+    points2d, visibility = points2d.to(device), visibility.to(device)
+    frames, n = visibility.shape
+    print(f"{name}: {frames} frames, {n} points, {int((visibility == 0).sum())} missing")
+
+    model, history, out, seconds = fit(args, points2d, visibility)
+    shapes, shapes_camera = object_frame_shapes(out), camera_frame_shapes(out)
     print(
         f"K={args.k}, {len(history.loss)} evaluations, {seconds:.1f} s, final loss "
         f"{history.loss[-1]:.3e}, converged {int(out.converged.sum())}/{frames}"
     )
-
     result = {
         "shapes": shapes,
         "shapes_camera": shapes_camera,

@@ -56,9 +56,8 @@ import matplotlib.pyplot as plt
 import torch
 from tqdm.auto import tqdm
 
-from ttp.data import SyntheticCategory, bird_template, camera_from_batch, load_template
+from ttp.data import SyntheticCategory, bird_template, load_template
 from ttp.geometry import WeakPerspectiveCamera, save_mesh, so3_exp
-from ttp.metrics import aligned_vertex_error
 from ttp.models import (
     METRICS,
     TTP,
@@ -74,6 +73,7 @@ from ttp.models import (
     check_writable_directory,
     per_image_metrics,
     seed_everything,
+    shape_error_sources,
     summarize,
 )
 from ttp.render import render_shaded
@@ -534,45 +534,6 @@ def solver_table(model, test, template) -> dict[str, dict]:
     return rows
 
 
-@torch.no_grad()
-def shape_table(model, test, template) -> dict[str, dict]:
-    """Table 4: where the trained ``ttp_kp``'s shape error comes from (aligned vertex error,
-    test split). The same solve (the model's solver) with its learned basis or the generator's
-    true bend modes, on its regressed points or on the exact projections of the true shapes
-    (the visible vertices): the basis's reach against the points' accuracy."""
-    batch = test.batch(list(range(len(test))))
-    truth = batch["vertices"]
-    unit = float(template.verts.square().sum(-1).mean().sqrt())
-    points, visibility = model.regress(batch["image"])
-    exact = camera_from_batch(batch).project(truth)
-    seen = batch["vertex_visibility"].to(exact.dtype)
-
-    def error(verts: torch.Tensor) -> float:
-        return float(aligned_vertex_error(verts, truth, unit).mean())
-
-    def solved(basis, template_verts, pts, weights) -> float:
-        return error(model.solver(pts, template_verts, basis, weights).vertices)
-
-    flat = template.verts.expand_as(truth).contiguous()
-    learned = model.template.expand_as(truth).contiguous()
-    return {
-        "initial template, undeformed": {"vertex_error": error(flat)},
-        "learned template, undeformed": {"vertex_error": error(learned)},
-        "learned basis, regressed points (the model)": {
-            "vertex_error": solved(model.basis, model.template, points, visibility)
-        },
-        "learned basis, exact projections": {
-            "vertex_error": solved(model.basis, model.template, exact, seen)
-        },
-        "true modes, regressed points": {
-            "vertex_error": solved(template.modes, template.verts, points, visibility)
-        },
-        "true modes, exact projections": {
-            "vertex_error": solved(template.modes, template.verts, exact, seen)
-        },
-    }
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     start = time.perf_counter()
@@ -596,7 +557,8 @@ def main(argv: list[str] | None = None) -> int:
         main_model = load_model(by_name["ttp_kp"]["run"], template, args)
         report["iterations"] = solver_table(main_model, test, template)
         if main_model.num_basis:
-            report["shape"] = shape_table(main_model, test, template)
+            values = shape_error_sources(main_model, test, template.modes, template.verts)
+            report["shape"] = {k: {"vertex_error": v} for k, v in values.items()}
 
     summary = (
         f"{len(template.verts)}-vertex template, {args.image_size} px, {args.train_size} training "

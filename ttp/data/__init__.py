@@ -14,6 +14,7 @@ library layer but models).
 - :func:`load_cub_keypoints`: the CUB-200-2011 keypoint annotations as arrays
   (:class:`CUBKeypoints`), with :func:`cub_split`, :func:`normalize_by_box`,
   :func:`flip_keypoints` and a synthetic stand-in, :func:`synthetic_cub_keypoints`.
+- :func:`load_tracks`: 2D tracks and ground truth of NR-SfM sequences (:class:`Tracks`).
 
 Example:
     >>> from ttp.data import SyntheticCategory
@@ -37,6 +38,7 @@ from .cub import (
 from .symmetry import keypoint_flip_from_names, mirror_permutation
 from .synthetic import PoseDistribution, SyntheticCategory, camera_from_batch
 from .template import CategoryTemplate, load_template
+from .tracks import Tracks, load_tracks
 
 __all__ = [
     "CUB_KEYPOINT_FLIP",
@@ -45,6 +47,7 @@ __all__ = [
     "ImageCollection",
     "PoseDistribution",
     "SyntheticCategory",
+    "Tracks",
     "bend_modes",
     "bird_template",
     "camera_from_batch",
@@ -53,6 +56,7 @@ __all__ = [
     "keypoint_flip_from_names",
     "load_cub_keypoints",
     "load_template",
+    "load_tracks",
     "mirror_permutation",
     "normalize_by_box",
     "part_weights",

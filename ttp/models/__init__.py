@@ -36,7 +36,7 @@ from ttp._io import (
 
 from .cmr import CMRBaseline
 from .encoder import ResNet18Encoder
-from .evaluation import METRICS, evaluate, per_image_metrics, summarize
+from .evaluation import METRICS, evaluate, per_image_metrics, shape_error_sources, summarize
 from .heads import SoftArgmaxPointHead
 from .objective import TERMS, EquivarianceWarps, LossWeights, TrainingObjective, TrainingStep
 from .reconstruction import (
@@ -94,6 +94,7 @@ __all__ = [
     "render_reconstruction",
     "rigid_factorization",
     "seed_everything",
+    "shape_error_sources",
     "silhouette_sigma",
     "summarize",
 ]

@@ -30,7 +30,7 @@ from ttp.metrics import aligned_vertex_error, keypoint_pck, mask_iou, rotation_e
 from ._runtime import load_samples
 from .reconstruction import MeshReconstructor
 
-__all__ = ["METRICS", "evaluate", "per_image_metrics", "summarize"]
+__all__ = ["METRICS", "evaluate", "per_image_metrics", "shape_error_sources", "summarize"]
 
 #: the metrics of :func:`evaluate`, in order
 METRICS = (
@@ -233,3 +233,62 @@ def summarize(values: dict[str, torch.Tensor]) -> dict[str, float]:
     if "vertex_error" in values:
         result["vertex_error"] = float(values["vertex_error"].mean())
     return result
+
+
+@torch.no_grad()
+def shape_error_sources(
+    model: MeshReconstructor,
+    dataset: object,
+    true_modes: torch.Tensor,
+    initial_template: torch.Tensor,
+) -> dict[str, float]:
+    """Where a point-regressing model's shape error comes from, on data with ground truth.
+
+    The model's own solver, with its learned basis or with the generator's true modes, on its
+    regressed points or on the exact projections of the true shapes (the visible vertices),
+    and the templates undeformed; each the mean aligned vertex error
+    (:func:`~ttp.metrics.aligned_vertex_error`, in units of the initial template's RMS
+    radius). A learned basis that cannot express the true bends shows as "learned basis,
+    exact projections" near the undeformed template; points too inaccurate to carry them as
+    "true modes, regressed points" at or above it.
+
+    Args:
+        model: a :class:`~ttp.models.TTP` (it regresses points and has a ``solver`` and a
+            ``basis``).
+        dataset: samples with ``"image"``, ``"vertices"``, ``"vertex_visibility"`` and the
+            ground-truth camera (``ttp.data.SyntheticCategory``), evaluated as one batch.
+        true_modes: (K', N, 3) the generator's deformation modes.
+        initial_template: (N, 3) the template the model started from.
+
+    Returns:
+        The six errors by name (see the keys).
+    """
+    from ttp.data import camera_from_batch
+
+    if not getattr(model, "regresses_points", False):
+        raise TypeError("model: expected a model that regresses points (TTP)")
+    batch = load_samples(dataset, list(range(len(dataset))))
+    device = initial_template.device
+    batch = {k: v.to(device) for k, v in batch.items()}
+    truth = batch["vertices"]
+    unit = float(initial_template.square().sum(-1).mean().sqrt())
+    points, visibility = model.regress(batch["image"])
+    exact = camera_from_batch(batch).project(truth)
+    seen = batch["vertex_visibility"].to(exact.dtype)
+
+    def error(verts: torch.Tensor) -> float:
+        return float(aligned_vertex_error(verts, truth, unit).mean())
+
+    def solved(basis, template, pts, weights) -> float:
+        return error(model.solver(pts, template, basis, weights).vertices)
+
+    return {
+        "initial template, undeformed": error(initial_template.expand_as(truth).contiguous()),
+        "learned template, undeformed": error(model.template.expand_as(truth).contiguous()),
+        "learned basis, regressed points (the model)": solved(
+            model.basis, model.template, points, visibility
+        ),
+        "learned basis, exact projections": solved(model.basis, model.template, exact, seen),
+        "true modes, regressed points": solved(true_modes, initial_template, points, visibility),
+        "true modes, exact projections": solved(true_modes, initial_template, exact, seen),
+    }

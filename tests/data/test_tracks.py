@@ -1,0 +1,63 @@
+"""NR-SfM tracks: the real Akhter et al. sequences, round trips, and corrupt files named."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from builders import shared_data_dir
+
+from ttp.data import load_tracks
+
+NRSFM = shared_data_dir() / "nrsfm"
+
+
+@pytest.mark.skipif(not (NRSFM / "stretch.mat").is_file(), reason="no NR-SfM sequences")
+def test_a_real_sequence():
+    tracks = load_tracks(NRSFM / "stretch.mat")
+    assert tracks.W.shape == (2 * tracks.num_frames, tracks.num_points)
+    assert tracks.S is not None and tracks.S.shape == (3 * tracks.num_frames, tracks.num_points)
+    assert tracks.W.dtype == np.float64 and np.isfinite(tracks.S).all()
+
+
+def test_npz_round_trip_and_missing_ground_truth(tmp_path):
+    W = np.arange(24.0).reshape(4, 6)
+    W[1, 2] = np.nan
+    S = np.ones((6, 6))
+    np.savez(tmp_path / "a.npz", W=W, S=S)
+    np.savez(tmp_path / "b.npz", W=W)
+    a, b = load_tracks(tmp_path / "a.npz"), load_tracks(tmp_path / "b.npz")
+    np.testing.assert_array_equal(a.W, W)
+    np.testing.assert_array_equal(a.S, S)
+    assert b.S is None and (a.num_frames, a.num_points) == (2, 6)
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "message"),
+    [
+        ("tracks.txt", b"W", "expected a .mat or .npz"),
+        ("garbage.npz", b"not a zip", "not a .npz archive"),
+        ("garbage.mat", b"MATLAB 5.0 MAT-file garbage", "not a readable .mat"),
+    ],
+)
+def test_bad_files_are_named(tmp_path, name, content, message):
+    (tmp_path / name).write_bytes(content)
+    with pytest.raises(ValueError, match=message) as error:
+        load_tracks(tmp_path / name)
+    assert name in str(error.value)
+
+
+def test_bad_layouts(tmp_path):
+    np.savez(tmp_path / "odd.npz", W=np.zeros((3, 4)))
+    np.savez(tmp_path / "s.npz", W=np.zeros((4, 4)), S=np.zeros((5, 4)))
+    np.savez(tmp_path / "none.npz", X=np.zeros((4, 4)))
+    np.savez(tmp_path / "full.npz", W=np.zeros((4, 4)))
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes((tmp_path / "full.npz").read_bytes()[:100])
+    for name, message in (
+        ("odd.npz", "W of shape"), ("s.npz", "S of shape"), ("none.npz", "no field W"),
+        ("truncated.npz", "truncated.npz"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            load_tracks(tmp_path / name)
+    with pytest.raises(FileNotFoundError, match=r"absent\.mat"):
+        load_tracks(tmp_path / "absent.mat")
