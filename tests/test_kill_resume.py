@@ -1,4 +1,4 @@
-"""SIGKILL at random points, then resume: the reproduction example (data cache, trainings,
+"""SIGKILL at seven points, then resume: the reproduction example (data cache, trainings,
 checkpoints, reports) ends with exactly the metrics of an uninterrupted run. Slow (about a
 minute): scripts/test_slow.sh runs it."""
 
@@ -47,6 +47,22 @@ def _checkpoint_being_written(out: Path) -> bool:
     return any((out / "runs").glob("*/.checkpoint.pt.*.tmp"))
 
 
+def _cache_being_written(out: Path) -> bool:
+    return any((out / "data").glob(".*.pt.*.tmp"))
+
+
+def _kill_when(out: Path, seen, label: str, wall: float, kills: list) -> None:
+    """Start a run and SIGKILL it as soon as ``seen(out)``; record the kill."""
+    process = _start(out)
+    deadline = time.perf_counter() + 4 * wall
+    while process.poll() is None and time.perf_counter() < deadline:
+        if seen(out):
+            kills.append((label, _kill(process)))
+            break
+        time.sleep(0.0005)
+    _kill(process)
+
+
 @pytest.mark.slow
 def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     reference_out = tmp_path / "reference"
@@ -59,23 +75,19 @@ def test_sigkill_at_random_points_then_resume_gives_the_uninterrupted_metrics(tm
     out = tmp_path / "killed"
     rng = random.Random(0)
     kills = []
-    # one kill while a checkpoint is being written (between its temporary file and the rename)
-    process = _start(out)
-    deadline = time.perf_counter() + 4 * wall
-    while process.poll() is None and time.perf_counter() < deadline:
-        if _checkpoint_being_written(out):
-            kills.append(("during a checkpoint write", _kill(process)))
-            break
-        time.sleep(0.0005)
-    _kill(process)
-    assert kills and kills[0] == ("during a checkpoint write", True), "no checkpoint write seen"
+    # one kill while the data cache is being written and one while a checkpoint is (between
+    # the temporary file and the rename), then five at random moments
+    _kill_when(out, _cache_being_written, "during the data cache write", wall, kills)
+    _kill_when(out, _checkpoint_being_written, "during a checkpoint write", wall, kills)
+    labels = [label for label, killed in kills if killed]
+    assert labels == ["during the data cache write", "during a checkpoint write"], kills
     # five more at random times of a run (data generation, training, evaluation, reports)
     for _ in range(5):
         process = _start(out)
         delay = rng.uniform(0.1, 0.9) * wall
         time.sleep(delay)
         kills.append((f"after {delay:.1f} s", _kill(process)))
-    assert sum(killed for _, killed in kills) >= 5, kills
+    assert sum(killed for _, killed in kills) >= 6, kills
 
     final = subprocess.run(_command(out), capture_output=True, text=True)
     assert final.returncode == 0, final.stderr[-2000:]

@@ -81,3 +81,24 @@ def test_negative_visibility_unchecked_is_not_converged():
     out = PoseDeformSolver(check_values=False)(p.points2d, p.template, p.basis, visibility)
     assert out.converged.tolist() == [True, True, False, True]
     assert torch.isfinite(out.rotation).all()
+
+
+def test_a_solution_no_better_than_the_trivial_one_is_not_converged():
+    """explains_data: the scale -> 0 limit costs the points' spread; a solve that does not
+    beat it (a scale at its floor, a stationary point above it) is degenerate."""
+    from ttp.solvers._inputs import Correspondences
+    from ttp.solvers._solve import explains_data
+
+    g = torch.Generator().manual_seed(0)
+    points = torch.randn(3, 10, 2, generator=g, dtype=torch.float64)
+    visibility = torch.ones(3, 10, dtype=torch.float64)
+    data = Correspondences(
+        points, visibility, torch.randn(10, 3, dtype=torch.float64),
+        torch.zeros(0, 10, 3, dtype=torch.float64), torch.zeros((), dtype=torch.float64),
+    )  # fmt: skip
+    spread = ((points - points.mean(1, keepdim=True)) ** 2).sum((1, 2))
+    cost = torch.stack((0.5 * spread[0], spread[1], 2 * spread[2]))
+    assert explains_data(data, cost).tolist() == [True, False, False]
+    # a solve of the same random points converges where it explains some of their spread
+    out = PoseSolver()(points, data.template, visibility)
+    assert (out.converged == (out.cost < spread * (1 - 1e-8))).all()

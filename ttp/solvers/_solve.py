@@ -94,6 +94,21 @@ def well_posed(data: Correspondences, hessian: torch.Tensor) -> torch.Tensor:
     return (effective >= 4 - 1e-6) & spread_ok & (smallest > eps**0.5)
 
 
+def explains_data(data: Correspondences, cost: torch.Tensor) -> torch.Tensor:
+    """(B,) whether the solution's cost is below the trivial one: the limit scale -> 0, every
+    point projected to the visible points' mean (c = 0), costs their spread
+    :math:`\\sum_i v_i |u_i - \\bar u|^2` and is always available, so a minimum that does not
+    beat it by at least ``sqrt(eps)`` of it is degenerate (its scale at the floor, or a
+    stationary point above the trivial cost) and is not reported as converged. Only where
+    the scale and translation are solved (``scale="joint"``): with them fixed the trivial
+    solution is not available."""
+    v = data.visibility
+    total = v.sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
+    mean = (v[..., None] * data.points2d).sum(1) / total[:, None]
+    spread = (v * ((data.points2d - mean[:, None]) ** 2).sum(-1)).sum(-1)
+    return cost < (1 - torch.finfo(v.dtype).eps ** 0.5) * spread
+
+
 def ridge_coefficients(
     data: Correspondences, rotation: torch.Tensor, translation: torch.Tensor, scale: torch.Tensor
 ) -> torch.Tensor:
@@ -223,6 +238,8 @@ def solve(data: Correspondences, options: SolveOptions) -> Solved:
         start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
         sol = wp.levenberg_marquardt(start, detached, free, max_iters=max_iters, tol=tol)
         converged = sol.converged & well_posed(detached, sol.hessian)
+        if bool(free[3]):  # the trivial solution needs a free scale and translation
+            converged = converged & explains_data(detached, sol.cost)
 
     R, t, log_s, c = ImplicitSolution.apply(
         tuple(bool(f) for f in free),

@@ -259,9 +259,10 @@ def _stationary(
     L, info = torch.linalg.cholesky_ex(A + torch.diag_embed(floor.expand_as(diag)))
     decrement = (torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1) * g).sum(-1)
     stationary = (info == 0) & (decrement <= eps**0.75 * lin.cost + (100 * eps) ** 2 * spread)
-    from ._solve import well_posed
+    from ._solve import explains_data, well_posed
 
-    return stationary & well_posed(data, A) & torch.isfinite(lin.cost)
+    explained = explains_data(data, lin.cost) if bool(free[3]) else torch.ones_like(stationary)
+    return stationary & well_posed(data, A) & explained & torch.isfinite(lin.cost)
 
 
 def theseus_solve(
