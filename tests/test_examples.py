@@ -31,6 +31,21 @@ def test_demo_geometry(tmp_path: Path) -> None:
     assert (out / "views.png").stat().st_size > 0
 
 
+def test_fit_camera_small(tmp_path: Path) -> None:
+    out = tmp_path / "fit"
+    command = [sys.executable, str(ROOT / "examples" / "fit_camera.py"), "--out", str(out)]
+    result = subprocess.run(
+        [*command, "--size", "48", "--iterations", "30", "--threads", "1"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["iterations"] == len(metrics["history"]) <= 30
+    assert metrics["final_iou"] > metrics["start_iou"]  # the descent moves the camera the right way
+    assert 0.2 < metrics["coverage"] < 0.4 and metrics["seconds_per_iteration_median"] > 0
+    assert (out / "fit.png").stat().st_size > 0
+
+
 def test_reproduce_ttp_tiny(tmp_path: Path) -> None:
     """The main job end to end at a size of seconds: every output the README promises."""
     out = tmp_path / "ttp"
@@ -84,6 +99,7 @@ def test_reproduce_ttp_tiny(tmp_path: Path) -> None:
         ("demo_geometry.py", [], "out"),
         ("cub_keypoints.py", ["--quick", "--synthetic"], "out"),
         ("nrsfm.py", [], "out/result.npz"),
+        ("fit_camera.py", [], "out"),
     ],
 )
 def test_every_tool_reports_an_unwritable_out_first(tmp_path: Path, script, args, out) -> None:
