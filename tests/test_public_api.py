@@ -159,6 +159,7 @@ PUBLIC = {
     "ttp.data": [
         "CUBKeypoints",
         "CUB_KEYPOINT_FLIP",
+        "CUB_KEYPOINT_NAMES",
         "CategoryTemplate",
         "ImageCollection",
         "PoseDistribution",

@@ -935,3 +935,12 @@ def test_load_mesh_names_a_corrupt_file(tmp_path):
     path.write_text("v 0 0 0\nv 1 0 0\nf 1 2 x\n")
     with pytest.raises(ValueError, match=r"bad\.obj"):
         load_mesh(path)
+
+
+def test_split_faces_checks_its_arguments():
+    from ttp.geometry.mesh import split_faces
+
+    with pytest.raises(ShapeError, match="midpoints"):
+        split_faces(torch.tensor([[0, 1, 2]]), torch.tensor([[3, 4]]))
+    with pytest.raises(TypeError, match="faces"):
+        split_faces(torch.tensor([[0.0, 1, 2]]), torch.tensor([[3, 4, 5]]))

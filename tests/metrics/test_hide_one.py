@@ -130,3 +130,14 @@ def test_procrustes_mean_refuses_a_keypoint_never_visible():
     v[:, 2] = 0
     with pytest.raises(ValueError, match="visibility"):
         procrustes_mean_2d(torch.zeros(3, 4, 2, dtype=torch.float64), v)
+
+
+def test_bad_arguments_are_named():
+    points = torch.zeros(2, 4, 2, dtype=torch.float64)
+    none = hide_one_queries(torch.zeros(2, 4), min_visible=2)
+    with pytest.raises(ValueError, match="queries"):
+        hide_one_pck(points.new_zeros(0, 2), points, none, 2.0)
+    with pytest.raises(TypeError, match="min_visible"):
+        hide_one_queries(torch.ones(2, 4), min_visible=2.5)
+    with pytest.raises(ValueError, match="visibility"):
+        procrustes_mean_2d(points, torch.ones(3, 4, dtype=torch.float64))

@@ -64,3 +64,8 @@ def test_visible_vertices_match_the_z_buffer():
     assert torch.equal(visible[0], expected)
     assert 10 < int(visible.sum()) < 32  # a convex mesh seen from one side: about half
     assert visible[0, ndc[0, :, 2].argmin()] and not visible[0, ndc[0, :, 2].argmax()]
+
+
+def test_a_light_of_the_wrong_length_is_named():
+    with pytest.raises(ShapeError, match="light"):
+        lambertian(torch.ones(1, 2, 3), torch.ones(4), 0.3)

@@ -28,6 +28,7 @@ from .bird import bird_template
 from .collection import ImageCollection, write_image_collection
 from .cub import (
     CUB_KEYPOINT_FLIP,
+    CUB_KEYPOINT_NAMES,
     CUBKeypoints,
     cub_split,
     flip_keypoints,
@@ -42,6 +43,7 @@ from .tracks import Tracks, load_tracks
 
 __all__ = [
     "CUB_KEYPOINT_FLIP",
+    "CUB_KEYPOINT_NAMES",
     "CUBKeypoints",
     "CategoryTemplate",
     "ImageCollection",

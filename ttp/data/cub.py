@@ -242,8 +242,9 @@ def synthetic_cub_keypoints(seed: int, images: int = 600, modes: int = 2) -> CUB
 
     A random template of 15 points, symmetric under :data:`CUB_KEYPOINT_FLIP` (so that the flip
     augmentation is exact), and ``modes`` random symmetric modes; each image draws
-    coefficients (standard deviation 0.15 of the template's RMS radius), a rotation (a
-    uniform angle about z after tilts of standard deviation 0.4 rad about x and y), a scale
+    coefficients (standard deviation 0.15 of the template's RMS radius), a rotation (tilts of
+    standard deviation 0.4 rad about x and y, then a uniform angle about z, the viewing axis:
+    an in-plane turn of the image, so the out-of-plane views vary by the tilts only), a scale
     and a translation, noise of 0.5 % of the box, and hides 20 % of the parts at random (at
     least 6 stay visible). Pixel coordinates around (200, 200); the box is the box of all 15
     projections; ten classes in turn.

@@ -30,6 +30,8 @@ __all__ = [
     "loop_subdivide",
     "mesh_edges",
     "normalize_verts",
+    "save_mesh",
+    "split_faces",
     "vertex_adjacency",
     "vertex_normals",
 ]
@@ -396,6 +398,8 @@ def split_faces(faces: torch.Tensor, midpoints: torch.Tensor) -> torch.Tensor:
                 [2, 5, 4],
                 [3, 4, 5]])
     """
+    sizes = check_tensor(faces, "faces", ("F", 3), floating=False)
+    check_tensor(midpoints, "midpoints", ("F", 3), floating=False, sizes=sizes)
     a, b, c = faces.unbind(1)
     ab, bc, ca = midpoints.unbind(1)
     corners = ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))

@@ -369,5 +369,5 @@ def camera_flip_loss(
     camera = WeakPerspectiveCamera(
         rotation, rotation.new_zeros(batch, 2), rotation.new_ones(batch), check=False
     )
-    values = geodesic_distance(rotation_flipped, camera.mirror().rotation)
+    values = geodesic_distance(rotation_flipped, camera.mirror().rotation, check=False)
     return reduce_loss(values, reduction)

@@ -82,7 +82,9 @@ def hide_one_queries(visibility: torch.Tensor, min_visible: int = 5) -> HideOneQ
     if isinstance(visibility, torch.Tensor) and visibility.dtype == torch.bool:
         visibility = visibility.to(torch.float64)
     check_tensor(visibility, "visibility", ("N", "P"))
-    if isinstance(min_visible, bool) or not isinstance(min_visible, int) or min_visible < 1:
+    if isinstance(min_visible, bool) or not isinstance(min_visible, int):
+        raise TypeError(f"min_visible: expected an int, got {min_visible!r}")
+    if min_visible < 1:
         raise ValueError(f"min_visible: expected a positive int, got {min_visible!r}")
     v = visibility
     eligible = (v > 0).sum(-1) >= min_visible
@@ -149,9 +151,14 @@ def hide_one_pck(
 
     Returns:
         :class:`HideOneResult`.
+
+    Raises:
+        ValueError: no queries (a PCK of nothing is undefined).
     """
     sizes = check_tensor(points, "points", ("N", "P", 2))
     check_tensor(predicted, "predicted", (len(queries.image), 2))
+    if len(queries.image) == 0:  # the mean of nothing (docs/conventions, empty batches)
+        raise ValueError("queries: expected at least one query, got none (no eligible image)")
     q, num = len(queries.image), sizes["P"]
     rows = torch.arange(q)
     hidden = queries.keypoint
@@ -189,7 +196,10 @@ def procrustes_mean_2d(
     Returns:
         (P, 2) the layout.
     """
-    check_tensor(points, "points", ("N", "P", 2))
+    sizes = check_tensor(points, "points", ("N", "P", 2))
+    if isinstance(visibility, torch.Tensor) and visibility.dtype == torch.bool:
+        visibility = visibility.to(points.dtype)
+    check_tensor(visibility, "visibility", ("N", "P"), sizes=sizes)
     v = visibility.to(points.dtype)
     count = v.sum(0)
     if bool((count == 0).any()):

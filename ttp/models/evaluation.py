@@ -268,8 +268,13 @@ def shape_error_sources(
     if not getattr(model, "regresses_points", False):
         raise TypeError("model: expected a model that regresses points (TTP)")
     batch = load_samples(dataset, list(range(len(dataset))))
-    device = initial_template.device
-    batch = {k: v.to(device) for k, v in batch.items()}
+    like = model.template
+    batch = {
+        k: v.to(device=like.device, dtype=like.dtype if v.is_floating_point() else v.dtype)
+        for k, v in batch.items()
+    }
+    initial_template = initial_template.to(like)
+    true_modes = true_modes.to(like)
     truth = batch["vertices"]
     unit = float(initial_template.square().sum(-1).mean().sqrt())
     points, visibility = model.regress(batch["image"])

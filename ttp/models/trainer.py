@@ -36,7 +36,7 @@ import csv
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -249,7 +249,13 @@ class Trainer:
         copies = 2 if cfg.stage_weights(step).camera_flip > 0 else 1
         generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         warps = random_affine_matrices(
-            copies * cfg.batch_size, height, width, **asdict(cfg.warps), generator=generator
+            copies * cfg.batch_size,
+            height,
+            width,
+            scale=cfg.warps.scale,
+            degrees=cfg.warps.degrees,
+            translate=cfg.warps.translate,
+            generator=generator,
         ).view(copies, cfg.batch_size, 3, 3)
         mine = warps[:, self.rank :: self.world_size].reshape(-1, 3, 3)
         return mine.to(dtype=self.dtype, device=self.device)

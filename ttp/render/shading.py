@@ -34,14 +34,16 @@ def lambertian(
         tensor([[1.0000, 0.2500]])
     """
     check_tensor(normals, "normals", ("B", "N", 3))
-    if light.dim() == 1:
+    if isinstance(light, torch.Tensor) and light.dim() == 1:
+        check_tensor(light, "light", (3,))
         light = light.expand(normals.shape[0], 3)
     check_tensor(light, "light", (normals.shape[0], 3))
     diffuse = (normals * light[:, None]).sum(-1).clamp(min=0)
     return ambient + (1 - ambient) * diffuse
 
 
-#: the preview light: from the upper left, in front of the object (camera frame, towards -z)
+#: the preview light: from the upper right, in front of the object (camera frame: x right, y
+#: down, the camera at -z)
 _PREVIEW_LIGHT = (0.3 / math.sqrt(0.98), -0.5 / math.sqrt(0.98), -0.8 / math.sqrt(0.98))
 
 
@@ -56,7 +58,7 @@ def render_shaded(
     """A grey Lambertian render of meshes seen by a camera, for figures.
 
     The vertex normals (:func:`~ttp.geometry.vertex_normals`) are rotated into the camera
-    frame, shaded by :func:`lambertian` under a fixed light from the upper left in front of the
+    frame, shaded by :func:`lambertian` under a fixed light from the upper right in front of the
     object, and interpolated over the z-buffer's nearest faces.
 
     Args:
