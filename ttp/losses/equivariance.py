@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from ttp.geometry import WeakPerspectiveCamera, geodesic_distance
-from ttp.geometry.validation import check_choice, check_tensor, check_values
+from ttp.geometry.validation import check_choice, check_rotation, check_tensor, check_values
 
 from ._common import check_input, check_reduction, reduce_loss, weighted_mean
 
@@ -348,6 +348,10 @@ def camera_flip_loss(
     Returns:
         (B,) or () loss, radians.
 
+    Raises:
+        ValueError: a matrix that is not a rotation (:func:`ttp.geometry.check_rotation`: two
+            reductions per argument, as the other losses check their values at the entry).
+
     Note:
         At distance 0 (and pi) the geodesic distance is not differentiable; its gradient is
         the zero subgradient there, finite (see :func:`ttp.geometry.geodesic_distance`).
@@ -360,10 +364,11 @@ def camera_flip_loss(
         tensor(True)
     """
     sizes = check_tensor(rotation_flipped, "rotation_flipped", ("B", 3, 3))
-    check_values(rotation_flipped, "rotation_flipped")
+    check_rotation(rotation_flipped, "rotation_flipped")  # finite, orthonormal, det +1
     rotation = check_input(
         rotation, "rotation", ("B", 3, 3), sizes, rotation_flipped, "rotation_flipped"
     )
+    check_rotation(rotation, "rotation")
     check_reduction(reduction)
     batch = rotation.shape[0]
     camera = WeakPerspectiveCamera(
