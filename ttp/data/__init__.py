@@ -12,8 +12,8 @@ library layer but models).
   square around the box, resized, optionally flipped with the keypoint permutation;
   :func:`write_image_collection` writes samples in that layout.
 - :func:`load_cub_keypoints`: the CUB-200-2011 keypoint annotations as arrays
-  (:class:`CUBKeypoints`), with :func:`cub_split`, :func:`normalize_by_box`,
-  :func:`flip_keypoints` and a synthetic stand-in, :func:`synthetic_cub_keypoints`.
+  (:class:`CUBKeypoints`), with :func:`cub_split`, :func:`normalize_by_box` and a synthetic
+  stand-in, :func:`synthetic_cub_keypoints`; :func:`flip_keypoints` mirrors keypoints.
 - :func:`load_tracks`: 2D tracks and ground truth of NR-SfM sequences (:class:`Tracks`).
 
 Example:
@@ -31,12 +31,11 @@ from .cub import (
     CUB_KEYPOINT_NAMES,
     CUBKeypoints,
     cub_split,
-    flip_keypoints,
     load_cub_keypoints,
     normalize_by_box,
     synthetic_cub_keypoints,
 )
-from .symmetry import keypoint_flip_from_names, mirror_permutation
+from .symmetry import flip_keypoints, keypoint_flip_from_names, mirror_permutation
 from .synthetic import PoseDistribution, SyntheticCategory, camera_from_batch
 from .template import CategoryTemplate, load_template
 from .tracks import Tracks, load_tracks

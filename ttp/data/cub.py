@@ -1,5 +1,6 @@
-"""CUB-200-2011 keypoint annotations as arrays: the parser, the split, box normalisation and
-flip augmentation, and a synthetic stand-in with the same layout.
+"""CUB-200-2011 keypoint annotations as arrays: the parser, the split and box normalisation,
+and a synthetic stand-in with the same layout (flip augmentation is
+:func:`~ttp.data.flip_keypoints`, with the permutation read here).
 
 The annotation files (``part_locs.txt``, ``bounding_boxes.txt``, ``image_class_labels.txt``,
 ``parts.txt``, and optionally CMR's ``cmr_sfm/anno_train.mat``) are read in image-id order;
@@ -23,7 +24,6 @@ __all__ = [
     "CUB_KEYPOINT_NAMES",
     "CUBKeypoints",
     "cub_split",
-    "flip_keypoints",
     "load_cub_keypoints",
     "normalize_by_box",
     "synthetic_cub_keypoints",
@@ -196,31 +196,6 @@ def normalize_by_box(points: np.ndarray, visible: np.ndarray, box: np.ndarray) -
     size = box[:, 2:].max(-1)
     u = 2.0 * (points - centre[:, None]) / size[:, None, None]
     return torch.as_tensor(u * visible[..., None], dtype=torch.float64)
-
-
-def flip_keypoints(
-    keypoints: torch.Tensor, visibility: torch.Tensor, flip: torch.Tensor | tuple[int, ...]
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The keypoints of the horizontally mirrored images: x negated (NDC or any frame centred
-    on the flip axis), then re-indexed by the flip permutation.
-
-    Args:
-        keypoints: (B, P, 2).
-        visibility: (B, P).
-        flip: (P,) the permutation (keypoint ``j`` of the mirror is keypoint ``flip[j]``).
-
-    Returns:
-        ``(keypoints (B, P, 2), visibility (B, P))`` of the mirrored images.
-
-    Example:
-        >>> kp = torch.tensor([[[0.5, 0.1], [-0.2, 0.3]]])
-        >>> flip_keypoints(kp, torch.ones(1, 2), (1, 0))[0]
-        tensor([[[ 0.2000,  0.3000],
-                 [-0.5000,  0.1000]]])
-    """
-    flip = torch.as_tensor(flip, dtype=torch.int64, device=keypoints.device)
-    mirrored = keypoints[:, flip] * keypoints.new_tensor([-1.0, 1.0])
-    return mirrored, visibility[:, flip]
 
 
 def _symmetric(points: np.ndarray) -> np.ndarray:

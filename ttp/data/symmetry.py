@@ -1,5 +1,5 @@
-"""Mirror symmetry of templates and keypoints: the vertex mirror map of :math:`x \\mapsto -x`
-and the left/right pairing of keypoint names."""
+"""Mirror symmetry of templates and keypoints: the vertex mirror map of :math:`x \\mapsto -x`,
+the left/right pairing of keypoint names, and the keypoints of mirrored images."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 
 from ttp.geometry import check_tensor
 
-__all__ = ["keypoint_flip_from_names", "mirror_permutation"]
+__all__ = ["flip_keypoints", "keypoint_flip_from_names", "mirror_permutation"]
 
 
 def mirror_permutation(verts: torch.Tensor) -> torch.Tensor:
@@ -96,3 +96,28 @@ def keypoint_flip_from_names(names: Sequence[str]) -> tuple[int, ...] | None:
         marked = True
         perm.append(lookup[other])
     return tuple(perm) if marked else None
+
+
+def flip_keypoints(
+    keypoints: torch.Tensor, visibility: torch.Tensor, flip: torch.Tensor | tuple[int, ...]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The keypoints of the horizontally mirrored images: x negated (NDC or any frame centred
+    on the flip axis), then re-indexed by the flip permutation.
+
+    Args:
+        keypoints: (B, P, 2).
+        visibility: (B, P).
+        flip: (P,) the permutation (keypoint ``j`` of the mirror is keypoint ``flip[j]``).
+
+    Returns:
+        ``(keypoints (B, P, 2), visibility (B, P))`` of the mirrored images.
+
+    Example:
+        >>> kp = torch.tensor([[[0.5, 0.1], [-0.2, 0.3]]])
+        >>> flip_keypoints(kp, torch.ones(1, 2), (1, 0))[0]
+        tensor([[[ 0.2000,  0.3000],
+                 [-0.5000,  0.1000]]])
+    """
+    flip = torch.as_tensor(flip, dtype=torch.int64, device=keypoints.device)
+    mirrored = keypoints[:, flip] * keypoints.new_tensor([-1.0, 1.0])
+    return mirrored, visibility[:, flip]

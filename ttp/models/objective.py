@@ -68,6 +68,7 @@ The terms (each computed only when its weight is positive and what it needs is t
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from functools import cached_property
 
 import torch
 import torch.nn.functional as F
@@ -256,6 +257,16 @@ class TrainingStep:
     warps: torch.Tensor | None
     recon: Reconstruction
     renders: Renders
+
+    @cached_property
+    def texture_pairs(self) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """(render, image, mask) of the texture and of the mirrored texture, at the render
+        size: what both texture terms compare (computed once per step)."""
+        image = _resize(self.image, self.size)
+        return [
+            (self.renders.texture, image, self.mask_render),
+            (self.renders.mirrored_texture, image.flip(-1), self.mask_render.flip(-1)),
+        ]
 
 
 class TrainingObjective(nn.Module):
@@ -491,22 +502,13 @@ class TrainingObjective(nn.Module):
         rotation, b = step.recon.camera.rotation, step.batch_size
         return camera_flip_loss(rotation[b:], rotation[:b])
 
-    def _texture_pairs(self, step: TrainingStep) -> list[tuple[torch.Tensor, ...]]:
-        """(render, image, mask) of the texture and of the mirrored texture."""
-        image = _resize(step.image, step.size)
-        mask = step.mask_render
-        return [
-            (step.renders.texture, image, mask),
-            (step.renders.mirrored_texture, image.flip(-1), mask.flip(-1)),
-        ]
-
     def texture_term(self, step: TrainingStep) -> torch.Tensor:
         """L1 of the texture render and of the mirrored one, half each, on the mask."""
-        return sum(0.5 * texture_l1_loss(r, x, m) for r, x, m in self._texture_pairs(step))
+        return sum(0.5 * texture_l1_loss(r, x, m) for r, x, m in step.texture_pairs)
 
     def texture_ssim_term(self, step: TrainingStep) -> torch.Tensor:
         """The SSIM version of :meth:`texture_term`."""
-        return sum(0.5 * texture_ssim_loss(r, x, m) for r, x, m in self._texture_pairs(step))
+        return sum(0.5 * texture_ssim_loss(r, x, m) for r, x, m in step.texture_pairs)
 
     def keypoints_term(self, step: TrainingStep) -> torch.Tensor | None:
         """The keypoints of the projected mesh against the annotations."""

@@ -74,6 +74,15 @@ def free_mask(num_modes: int, scale_mode: str, device: torch.device) -> torch.Te
     return free
 
 
+def point_spread(data: Correspondences) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(spread, total)``, (B,) each: :math:`\\sum_i v_i |u_i - \\bar u|^2` about the visible
+    points' weighted mean :math:`\\bar u`, and :math:`\\sum_i v_i` (floored at ``tiny``)."""
+    v = data.visibility
+    total = v.sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
+    mean = (v[..., None] * data.points2d).sum(1) / total[:, None]
+    return (v * ((data.points2d - mean[:, None]) ** 2).sum(-1)).sum(-1), total
+
+
 def well_posed(data: Correspondences, hessian: torch.Tensor) -> torch.Tensor:
     """(B,) whether the solve is determined: at least 4 effective points (Kish's
     ``(sum v)^2 / sum v^2``), image points that are not all one point (else the minimum is at
@@ -83,9 +92,8 @@ def well_posed(data: Correspondences, hessian: torch.Tensor) -> torch.Tensor:
     v = data.visibility
     eps = torch.finfo(v.dtype).eps
     effective = v.sum(-1) ** 2 / (v * v).sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
-    total = v.sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
-    mean = (v[..., None] * data.points2d).sum(1) / total[:, None]
-    spread = (v * ((data.points2d - mean[:, None]) ** 2).sum(-1)).sum(-1) / total
+    spread, total = point_spread(data)
+    spread = spread / total
     magnitude = (v * (data.points2d**2).sum(-1)).sum(-1) / total
     spread_ok = spread > 1e3 * eps * magnitude + torch.finfo(v.dtype).tiny
     d = hessian.diagonal(dim1=-2, dim2=-1).clamp(min=torch.finfo(v.dtype).tiny).rsqrt()
@@ -102,11 +110,8 @@ def explains_data(data: Correspondences, cost: torch.Tensor) -> torch.Tensor:
     stationary point above the trivial cost) and is not reported as converged. Only where
     the scale and translation are solved (``scale="joint"``): with them fixed the trivial
     solution is not available."""
-    v = data.visibility
-    total = v.sum(-1).clamp(min=torch.finfo(v.dtype).tiny)
-    mean = (v[..., None] * data.points2d).sum(1) / total[:, None]
-    spread = (v * ((data.points2d - mean[:, None]) ** 2).sum(-1)).sum(-1)
-    return cost < (1 - torch.finfo(v.dtype).eps ** 0.5) * spread
+    spread, _ = point_spread(data)
+    return cost < (1 - torch.finfo(spread.dtype).eps ** 0.5) * spread
 
 
 def ridge_coefficients(
@@ -238,7 +243,7 @@ def solve(data: Correspondences, options: SolveOptions) -> Solved:
         start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
         sol = wp.levenberg_marquardt(start, detached, free, max_iters=max_iters, tol=tol)
         converged = sol.converged & well_posed(detached, sol.hessian)
-        if bool(free[3]):  # the trivial solution needs a free scale and translation
+        if scale_mode == "joint":  # the trivial solution needs a free scale and translation
             converged = converged & explains_data(detached, sol.cost)
 
     R, t, log_s, c = ImplicitSolution.apply(

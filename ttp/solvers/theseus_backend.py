@@ -244,7 +244,11 @@ _OPTIMIZER_KWARGS = {
 
 
 def _stationary(
-    final: wp.State, data: Correspondences, free: torch.Tensor, spread: torch.Tensor
+    final: wp.State,
+    data: Correspondences,
+    free: torch.Tensor,
+    spread: torch.Tensor,
+    solve_similarity: bool,
 ) -> torch.Tensor:
     """(B,) bool: the Newton decrement of the Gauss-Newton model at the solution is below
     eps^(3/4) of the cost. Theseus reports CONVERGED when the error stops changing, which also
@@ -261,7 +265,7 @@ def _stationary(
     stationary = (info == 0) & (decrement <= eps**0.75 * lin.cost + (100 * eps) ** 2 * spread)
     from ._solve import explains_data, well_posed
 
-    explained = explains_data(data, lin.cost) if bool(free[3]) else torch.ones_like(stationary)
+    explained = explains_data(data, lin.cost) if solve_similarity else torch.ones_like(stationary)
     return stationary & well_posed(data, A) & explained & torch.isfinite(lin.cost)
 
 
@@ -311,6 +315,6 @@ def theseus_solve(
     c = solution["coefficients"] if k else data.points2d.new_zeros(b, 0)
     with torch.no_grad():
         final = wp.State(R.detach(), t.detach(), log_s.detach(), c.detach())
-        converged = _stationary(final, detached, free, spread)
+        converged = _stationary(final, detached, free, spread, solve_similarity)
     iterations = info.converged_iter.to(device=data.points2d.device)
     return Solved(R, t, log_s.exp(), c, converged, iterations)
