@@ -1,7 +1,7 @@
 """A category-level 3D keypoint model of CUB birds, learned from 2D keypoints only.
 
 Learns a template and a K-mode deformation basis of the 15 CUB-200-2011 keypoints from the
-2D annotations of a train split (:func:`ttp.models.fit_shape_model`: a rigid factorisation,
+2D annotations of a train split (:func:`ttp.nrsfm.fit_shape_model`: a rigid factorisation,
 then gradient descent through :class:`~ttp.solvers.PoseDeformSolver`), with the left/right
 flip of every image as augmentation, and evaluates it by hide-one-keypoint reconstruction on
 the test split: for every test image and every visible keypoint, that keypoint is hidden, the
@@ -51,13 +51,8 @@ from ttp.metrics import (
     similarity_align,
     similarity_align_2d,
 )
-from ttp.models import (
-    DeformableShapeModel,
-    atomic_save_figure,
-    atomic_write_text,
-    check_writable_directory,
-    fit_shape_model,
-)
+from ttp.models import atomic_save_figure, atomic_write_text, check_writable_directory
+from ttp.nrsfm import DeformableShapeModel, fit_shape_model
 from ttp.solvers import PoseDeformSolver
 
 ROOT = Path(__file__).resolve().parents[1]

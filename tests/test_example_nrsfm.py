@@ -91,7 +91,7 @@ def test_npz_input_and_bad_input(tmp_path: Path) -> None:
     _check_outputs(out_path, frames, 8, 0)
     (tmp_path / "bad.txt").write_text("W")
     bad = _run(str(tmp_path / "bad.txt"))
-    assert bad.returncode != 0 and ".mat or .npz" in bad.stderr
+    assert bad.returncode != 0 and ".mat, .npz, .npy" in bad.stderr
     # corrupt or truncated inputs: one line naming the file, no traceback
     (tmp_path / "garbage.npz").write_bytes(b"not a zip")
     (tmp_path / "truncated.npz").write_bytes((tmp_path / "tracks.npz").read_bytes()[:200])
@@ -111,3 +111,34 @@ def test_out_writes_exactly_the_path_it_prints(tmp_path: Path) -> None:
     written = tmp_path / "results.npz"
     assert f"wrote {written}" in result.stdout
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results.npz"]
+
+
+def test_csv_input_chosen_k_and_per_frame_outputs(tmp_path: Path) -> None:
+    """CSV tracks with an entry left out, K chosen by the fit, a point cloud per frame and
+    pictures: each file is written and reads back."""
+    rng = np.random.default_rng(1)
+    shape, mode = rng.standard_normal((9, 3)), rng.standard_normal((9, 3))
+    lines = ["frame,point,x,y"]
+    for f in range(12):
+        q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        points = ((shape + 0.3 * np.sin(f) * mode) @ q.T)[:, :2]
+        lines += [f"{f},{p},{x!r},{y!r}" for p, (x, y) in enumerate(points.tolist())]
+    del lines[5]
+    (tmp_path / "tracks.csv").write_text("\n".join(lines) + "\n")
+    out_path = tmp_path / "out.npz"
+    result = _run(str(tmp_path / "tracks.csv"), "--iterations", "3", "--out", str(out_path),
+                  "--points-dir", str(tmp_path / "clouds"), "--points-format", "obj",
+                  "--png-dir", str(tmp_path / "png"), "--png-every", "6")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "1 missing" in result.stdout and "(chosen)" in result.stdout
+    with np.load(out_path) as data:
+        k = int(json.loads(str(data["summary"]))["k"])
+    assert 1 <= k <= 15
+    _check_outputs(out_path, 12, 9, k)
+    clouds = sorted((tmp_path / "clouds").iterdir())
+    assert [p.name for p in clouds[:2]] == ["frame_0000.obj", "frame_0001.obj"]
+    assert len(clouds) == 12 and clouds[0].read_text().count("\nv ") == 8
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == [
+        "frame_0000.png",
+        "frame_0006.png",
+    ]

@@ -19,7 +19,8 @@ ALLOWED = {
     "losses": {"geometry", "solvers", "render"},
     "metrics": {"geometry", "solvers", "render"},
     "data": {"geometry", "solvers", "render", "losses", "metrics"},
-    "models": {"geometry", "solvers", "render", "losses", "metrics", "data"},
+    "nrsfm": {"geometry", "solvers"},
+    "models": {"geometry", "solvers", "render", "losses", "metrics", "data", "nrsfm"},
 }
 #: modules at the package root that every layer may import (they import no layer)
 SHARED = {"_optional", "_io"}

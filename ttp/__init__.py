@@ -8,6 +8,6 @@ the installed version.
 
 __version__ = "0.1.0.dev0"
 
-SUBPACKAGES = ("geometry", "solvers", "render", "losses", "metrics", "models", "data")
+SUBPACKAGES = ("geometry", "solvers", "render", "losses", "metrics", "nrsfm", "models", "data")
 
 __all__ = ["SUBPACKAGES", "__version__"]

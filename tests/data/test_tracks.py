@@ -34,7 +34,11 @@ def test_npz_round_trip_and_missing_ground_truth(tmp_path):
 @pytest.mark.parametrize(
     ("name", "content", "message"),
     [
-        ("tracks.txt", b"W", "expected a .mat or .npz"),
+        ("tracks.txt", b"W", "expected a .mat, .npz, .npy, .csv"),
+        ("bad.csv", b"frame,point,x,y\n0,1,2\n", "bad.csv:2: expected 4 columns"),
+        ("words.csv", b"frame,point,x,y\n0,1,a,b\n", "words.csv:2: expected numbers"),
+        ("empty.csv", b"frame,point,x,y\n", "no observations"),
+        ("garbage.npy", b"not numpy", "not a readable .npy"),
         ("garbage.npz", b"not a zip", "not a .npz archive"),
         ("garbage.mat", b"MATLAB 5.0 MAT-file garbage", "not a readable .mat"),
     ],
@@ -61,3 +65,27 @@ def test_bad_layouts(tmp_path):
             load_tracks(tmp_path / name)
     with pytest.raises(FileNotFoundError, match=r"absent\.mat"):
         load_tracks(tmp_path / "absent.mat")
+
+
+def test_point_row_layouts_and_csv_agree(tmp_path):
+    """The same tracks as a (2F, P) matrix, an (F, P, 2) array (.npz and .npy) and CSV rows
+    (in any order, one observation left out) read back to one W; S likewise."""
+    g = np.random.default_rng(0)
+    points2d, shapes = g.normal(size=(3, 4, 2)), g.normal(size=(3, 4, 3))
+    points2d[1, 2] = np.nan
+    W = points2d.transpose(0, 2, 1).reshape(6, 4)
+    np.savez(tmp_path / "rows.npz", W=points2d, S=shapes)
+    np.save(tmp_path / "rows.npy", points2d)
+    lines = [
+        f"{f},{p},{float(points2d[f, p, 0])!r},{float(points2d[f, p, 1])!r}"
+        for f in range(3)
+        for p in range(4)
+    ]
+    del lines[1 * 4 + 2]  # frame 1, point 2: missing
+    (tmp_path / "rows.csv").write_text("frame,point,x,y\n" + "\n".join(reversed(lines)) + "\n")
+    for name in ("rows.npz", "rows.npy", "rows.csv"):
+        tracks = load_tracks(tmp_path / name)
+        np.testing.assert_array_equal(tracks.W, W)
+        np.testing.assert_array_equal(tracks.points2d(), points2d)
+    np.testing.assert_array_equal(load_tracks(tmp_path / "rows.npz").shapes(), shapes)
+    assert load_tracks(tmp_path / "rows.npy").shapes() is None

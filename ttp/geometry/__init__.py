@@ -32,6 +32,7 @@ from .mesh import (
     mesh_edges,
     normalize_verts,
     save_mesh,
+    save_points,
     vertex_adjacency,
     vertex_normals,
 )
@@ -90,6 +91,7 @@ __all__ = [
     "random_rotation",
     "rotation_6d_to_matrix",
     "save_mesh",
+    "save_points",
     "so3_exp",
     "so3_hat",
     "so3_left_jacobian",

@@ -31,6 +31,7 @@ __all__ = [
     "mesh_edges",
     "normalize_verts",
     "save_mesh",
+    "save_points",
     "split_faces",
     "vertex_adjacency",
     "vertex_normals",
@@ -127,6 +128,41 @@ def save_mesh(path: str | os.PathLike, verts: torch.Tensor, faces: torch.Tensor)
             f"path: trimesh cannot write {suffix!r} files, got {os.fspath(path)!r}"
         ) from error
     atomic_write(path, lambda f: f.write(data), binary=isinstance(data, bytes))
+
+
+def save_points(path: str | os.PathLike, points: torch.Tensor) -> None:
+    """Write a point cloud, atomically, as ASCII ``.ply`` (vertices only) or ``.obj`` (``v``
+    lines), keeping the point order; NaN coordinates are written as ``nan``.
+
+    Args:
+        path: the file to write (``.ply`` or ``.obj``); its directory must exist.
+        points: (N, 3) points.
+
+    Raises:
+        ShapeError, TypeError: ``points`` is not an (N, 3) floating tensor.
+        ValueError: another suffix.
+
+    Example:
+        >>> import tempfile, os
+        >>> path = os.path.join(tempfile.mkdtemp(), "cloud.obj")
+        >>> save_points(path, torch.tensor([[0.0, 1.0, 2.0]]))
+        >>> open(path).read().split()
+        ['v', '0', '1', '2']
+    """
+    from ttp._io import atomic_write_text
+
+    check_tensor(points, "points", ("N", 3))
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".ply", ".obj"):
+        raise ValueError(f"path: expected a .ply or .obj file, got {os.fspath(path)!r}")
+    rows = [" ".join(f"{float(c):.9g}" for c in p) for p in points.detach().cpu().double()]
+    if suffix == ".obj":
+        text = "".join(f"v {row}\n" for row in rows)
+    else:
+        header = f"ply\nformat ascii 1.0\nelement vertex {len(rows)}\n"
+        header += "property double x\nproperty double y\nproperty double z\nend_header\n"
+        text = header + "".join(f"{row}\n" for row in rows)
+    atomic_write_text(text, path)
 
 
 def normalize_verts(verts: torch.Tensor) -> torch.Tensor:

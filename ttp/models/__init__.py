@@ -12,18 +12,13 @@
   :func:`atomic_save_figure`: files written so that a killed process leaves the old file or
   the new one, never half of one; :func:`check_writable_directory` fails before any work.
 
-- :class:`DeformableShapeModel`: a template and a deformation basis whose weak-perspective
-  cameras and coefficients are solved per image by :class:`~ttp.solvers.PoseDeformSolver`.
-- :func:`fit_shape_model`: learns such a model from 2D tracks or keypoints (NR-SfM, category
-  keypoint models) by gradient descent through the solve, from :func:`rigid_factorization`.
-- :func:`object_frame_shapes`, :func:`camera_frame_shapes`: the reconstruction of a solve.
+The NR-SfM shape model and its fit, which the category keypoint example uses, live in
+:mod:`ttp.nrsfm`.
 
 Example:
-    >>> import torch
-    >>> from ttp.models import DeformableShapeModel
-    >>> model = DeformableShapeModel(torch.randn(10, 3), torch.randn(2, 10, 3))
-    >>> model.solve(torch.rand(4, 10, 2)).coefficients.shape
-    torch.Size([4, 2])
+    >>> from ttp.models import LossWeights
+    >>> LossWeights().keypoints, LossWeights.without_keypoints().keypoints
+    (12.0, 0.0)
 """
 
 from ttp._io import (
@@ -47,15 +42,6 @@ from .reconstruction import (
     render_reconstruction,
     silhouette_sigma,
 )
-from .shape_model import (
-    DeformableShapeModel,
-    FitHistory,
-    RigidFactorization,
-    camera_frame_shapes,
-    fit_shape_model,
-    object_frame_shapes,
-    rigid_factorization,
-)
 from .train_config import TrainConfig
 from .trainer import Trainer, TrainResult, seed_everything
 from .ttp_model import TTP
@@ -65,15 +51,12 @@ __all__ = [
     "TERMS",
     "TTP",
     "CMRBaseline",
-    "DeformableShapeModel",
     "EquivarianceWarps",
-    "FitHistory",
     "LossWeights",
     "MeshReconstructor",
     "Reconstruction",
     "Renders",
     "ResNet18Encoder",
-    "RigidFactorization",
     "SoftArgmaxPointHead",
     "TrainConfig",
     "TrainResult",
@@ -84,15 +67,11 @@ __all__ = [
     "atomic_save_figure",
     "atomic_write",
     "atomic_write_text",
-    "camera_frame_shapes",
     "canonical_view",
     "check_writable_directory",
     "evaluate",
-    "fit_shape_model",
-    "object_frame_shapes",
     "per_image_metrics",
     "render_reconstruction",
-    "rigid_factorization",
     "seed_everything",
     "shape_error_sources",
     "silhouette_sigma",

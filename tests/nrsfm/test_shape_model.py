@@ -1,4 +1,4 @@
-"""Tests for ``ttp.models.shape_model``: rigid factorisation, the shape model and its fit.
+"""Tests for ``ttp.nrsfm``: rigid factorisation, the shape model and its fit.
 
 References: the ground truth of noise-free synthetic views (a rigid shape, and a low-rank
 deforming shape whose modes have no camera-gauge part) under random weak-perspective cameras;
@@ -14,7 +14,7 @@ import torch
 
 from ttp.geometry import ShapeError, WeakPerspectiveCamera, random_rotation
 from ttp.metrics import nrsfm_error
-from ttp.models import (
+from ttp.nrsfm import (
     DeformableShapeModel,
     FitHistory,
     RigidFactorization,
@@ -125,7 +125,7 @@ def test_rigid_factorization_higher_rank_cameras_on_deforming_data() -> None:
 
 
 def test_metric_upgrade_jacobian_matches_autograd() -> None:
-    from ttp.models.shape_model import _metric_residuals
+    from ttp.nrsfm.factorization import _metric_residuals
 
     g = torch.Generator().manual_seed(0)
     a, b = torch.randn(7, 6, generator=g, dtype=F64), torch.randn(7, 6, generator=g, dtype=F64)

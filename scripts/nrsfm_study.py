@@ -1,0 +1,157 @@
+"""The NR-SfM figures of docs/nrsfm.rst: ``ttp.nrsfm.fit`` with its defaults on the Akhter et al.
+sequences, against K, with entries missing and with noise.
+
+Every run is ``fit(points2d, k, visibility)`` with no other option; one JSON line per run is
+appended to ``OUT/runs_PART.jsonl`` (a run already there is skipped, so an interrupted study
+resumes), and ``--figure`` draws e3D against K from it.
+
+Run (each part on its own, from the repository root):
+    python scripts/nrsfm_study.py --part bmm --out results/nrsfm_study
+    python scripts/nrsfm_study.py --part auto --out results/nrsfm_study
+    python scripts/nrsfm_study.py --part k --out results/nrsfm_study
+    python scripts/nrsfm_study.py --part missing --out results/nrsfm_study
+    python scripts/nrsfm_study.py --figure --out results/nrsfm_study
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ttp.data import load_tracks
+from ttp.metrics import nrsfm_error
+from ttp.models import atomic_save_figure, atomic_write_text
+from ttp.nrsfm import fit
+
+SEQUENCES = ("drink", "pickup", "yoga", "stretch", "dance")
+#: the basis sizes of the original authors (BMM)
+AUTHORS_K = {"drink": 12, "pickup": 12, "yoga": 10, "stretch": 11, "dance": 10}
+#: dance's camera is fixed, so its ground truth is in the camera frame (docs/nrsfm.rst)
+CAMERA_FRAME = {"dance"}
+K_VALUES = (2, 4, 6, 8, 10, 12, 15)
+
+
+def corrupt(points2d: np.ndarray, kind: str, level: float, seed: int) -> np.ndarray:
+    """Tracks with entries removed (NaN) at random or in bursts, or with Gaussian noise of
+    ``level`` times the shapes' RMS extent."""
+    g = np.random.default_rng(seed)
+    out = points2d.copy()
+    frames, n = out.shape[:2]
+    if kind == "random":
+        out[g.random((frames, n)) < level] = np.nan
+    elif kind == "bursts":  # per point, occlusions of F/10 frames until `level` of it is gone
+        length = max(1, frames // 10)
+        for p in range(n):
+            gone = np.zeros(frames, bool)
+            while gone.mean() < level:
+                start = g.integers(0, frames - length + 1)
+                gone[start : start + length] = True
+            out[gone, p] = np.nan
+    elif kind == "noise":
+        centred = points2d - points2d.mean(1, keepdims=True)
+        extent = np.sqrt((centred**2).sum(-1).mean())
+        out = out + level * extent * g.standard_normal(out.shape)
+    return out
+
+
+def run(name: str, k: int | None, kind: str, level: float, root: Path) -> dict:
+    tracks = load_tracks(root / f"{name}.mat")
+    points2d = corrupt(tracks.points2d(), kind, level, seed=0) if kind != "none" else None
+    u = torch.as_tensor(tracks.points2d() if points2d is None else points2d)
+    start = time.perf_counter()
+    result = fit(u, k)
+    seconds = time.perf_counter() - start
+    shapes = result.shapes_camera if name in CAMERA_FRAME else result.shapes
+    e3d = float(nrsfm_error(shapes, torch.as_tensor(tracks.shapes())))
+    return {
+        "sequence": name,
+        "k": k,
+        "chosen_k": result.num_modes,
+        "rank": result.rank,
+        "kind": kind,
+        "level": level,
+        "e3d": e3d,
+        "seconds": round(seconds, 2),
+        "threads": torch.get_num_threads(),
+    }
+
+
+def jobs(part: str) -> list[tuple[str, int | None, str, float]]:
+    if part == "bmm":
+        return [(s, AUTHORS_K[s], "none", 0.0) for s in SEQUENCES]
+    if part == "auto":
+        return [(s, None, "none", 0.0) for s in SEQUENCES]
+    if part == "k":
+        return [(s, k, "none", 0.0) for s in SEQUENCES for k in K_VALUES]
+    levels = [("random", 0.1), ("random", 0.3), ("random", 0.5), ("bursts", 0.1)]
+    levels += [("bursts", 0.3), ("bursts", 0.5), ("noise", 0.01), ("noise", 0.05)]
+    return [(s, AUTHORS_K[s], kind, level) for s in SEQUENCES for kind, level in levels]
+
+
+def figure(records: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for name in SEQUENCES:
+        rows = sorted(
+            (r["k"], r["e3d"])
+            for r in records
+            if r["sequence"] == name and r["kind"] == "none" and r["k"] is not None
+        )
+        if rows:
+            ax.plot(*zip(*rows, strict=True), marker="o", label=name)
+    ax.set_xlabel("K (modes)")
+    ax.set_ylabel("e3D")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("ttp.nrsfm.fit, defaults, against K")
+    fig.tight_layout()
+    atomic_save_figure(fig, path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--part", choices=("bmm", "auto", "k", "missing"))
+    parser.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=SEQUENCES)
+    parser.add_argument("--figure", action="store_true", help="draw e3D against K")
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    root = Path(os.environ.get("TTP_SHARED_DATA", "../shared/data")) / "nrsfm"
+    args.out.mkdir(parents=True, exist_ok=True)
+    records = [
+        json.loads(line)
+        for path in sorted(args.out.glob("runs_*.jsonl"))
+        for line in path.read_text().splitlines()
+    ]
+    if args.part:
+        log = args.out / f"runs_{args.part}.jsonl"  # one file per part: parts may run at once
+        done = {(r["sequence"], r["k"], r["kind"], r["level"]) for r in records}
+        lines = log.read_text().splitlines() if log.exists() else []
+        records = [json.loads(line) for line in lines]
+        for job in jobs(args.part):
+            if job in done or job[0] not in args.sequences:
+                continue
+            record = run(*job, root)
+            print(json.dumps(record), flush=True)
+            records.append(record)
+            text = "".join(json.dumps(r) + "\n" for r in records)
+            atomic_write_text(text, log)
+    if args.figure:
+        figure(records, args.out / "e3d_against_k.png")
+
+
+if __name__ == "__main__":
+    main()

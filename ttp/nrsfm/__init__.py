@@ -1,0 +1,41 @@
+r"""Non-rigid structure from motion: shapes and cameras from 2D tracks, and the deformable
+shape model that TTP-style category models reuse.
+
+``fit(tracks, k=None, visibility=None)`` is the method with its defaults (see
+:mod:`ttp.nrsfm.pipeline`); the pieces it composes are public too:
+
+The model is a template :math:`T` ``(P, 3)`` and a basis of :math:`K` modes :math:`B`
+``(K, P, 3)``; every image (frame, instance) :math:`f` sees the shape
+:math:`X_f = T + \sum_k c_{fk} B_k` through its own weak-perspective camera,
+:math:`u_{fi} = s_f (R_f X_{fi})_{xy} + t_f`.
+
+- :func:`rigid_factorization`: cameras and a rigid shape by factorisation with missing data.
+- :class:`DeformableShapeModel`: template and basis as parameters, with the gauge fixed; its
+  ``solve(points2d, visibility)`` gives every image's camera and coefficients through
+  :class:`~ttp.solvers.PoseDeformSolver`.
+- :func:`fit_shape_model`: learns template and basis for a set of 2D tracks or keypoints by
+  gradient descent through the solve.
+- :func:`object_frame_shapes` and :func:`camera_frame_shapes`: the reconstruction of a solve
+  in the units of the image points.
+"""
+
+from .factorization import RigidFactorization, rigid_factorization
+from .fitting import FitHistory, fit_shape_model
+from .model import DeformableShapeModel, camera_frame_shapes, object_frame_shapes
+from .pipeline import NRSfMResult, choose_num_modes, fit
+from .prior_free import PriorFreeShapes, prior_free_shapes
+
+__all__ = [
+    "DeformableShapeModel",
+    "FitHistory",
+    "NRSfMResult",
+    "PriorFreeShapes",
+    "RigidFactorization",
+    "camera_frame_shapes",
+    "choose_num_modes",
+    "fit",
+    "fit_shape_model",
+    "object_frame_shapes",
+    "prior_free_shapes",
+    "rigid_factorization",
+]

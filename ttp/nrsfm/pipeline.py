@@ -1,0 +1,197 @@
+r"""``fit(tracks)``: NR-SfM with one set of defaults, from 2D tracks to shapes and cameras.
+
+1. :func:`rigid_factorization` at rank :math:`\min(3(K + 1), P - 1, 2F)` (the rank of a
+   template and K modes, as in Dai, Li & He's camera estimate) gives the cameras.
+2. :func:`prior_free_shapes` gives every frame's shape for those cameras (the nuclear-norm
+   shapes of Dai, Li & He).
+3. Their mean and K leading principal modes start :func:`fit_shape_model`
+   (``init="prior_free"``), which refines template and basis, and so every frame's camera,
+   through :class:`~ttp.solvers.PoseDeformSolver`.
+4. :func:`prior_free_shapes` once more, for the refined cameras, gives the shapes returned.
+
+Without ``k``, K is the number of principal modes that hold 99% of the variance of the
+step-2 shapes about their mean (computed at the rank of K = 15, capped at 15).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ._checks import _check_points, _positive_int
+from .factorization import rigid_factorization
+from .fitting import FitHistory, fit_shape_model
+from .prior_free import prior_free_shapes
+
+__all__ = ["NRSfMResult", "choose_num_modes", "fit"]
+
+#: the largest K that ``fit`` chooses by itself
+MAX_AUTO_MODES = 15
+#: the share of the shapes' variance that the chosen modes hold
+AUTO_MODES_ENERGY = 0.99
+
+
+@dataclass(frozen=True)
+class NRSfMResult:
+    """The output of :func:`fit`.
+
+    Attributes:
+        shapes: (F, P, 3) each frame's shape in the object frame, in the units of the points
+            (scale applied, each frame's centroid removed).
+        shapes_camera: (F, P, 3) the same in the camera frame: x, y the image points (where
+            visible), z the depth.
+        rotation: (F, 3, 3) object-to-camera rotations.
+        translation: (F, 2) translations, in the units of the points.
+        scale: (F,) scales.
+        coefficients: (F, K) each frame's coefficients of the basis.
+        template: (P, 3) the learned template, zero mean and unit RMS radius.
+        basis: (K, P, 3) the learned modes, unit RMS each.
+        converged: (F,) whether each frame's final camera solve converged.
+        num_modes: K.
+        rank: the factorisation's rank.
+        history: the :class:`FitHistory` of the refinement.
+        seconds: the wall time of the whole fit.
+    """
+
+    shapes: torch.Tensor
+    shapes_camera: torch.Tensor
+    rotation: torch.Tensor
+    translation: torch.Tensor
+    scale: torch.Tensor
+    coefficients: torch.Tensor
+    template: torch.Tensor
+    basis: torch.Tensor
+    converged: torch.Tensor
+    num_modes: int
+    rank: int
+    history: FitHistory
+    seconds: float
+
+
+def _default_rank(num_modes: int, frames: int, points: int) -> int:
+    return max(3, min(3 * (num_modes + 1), points - 1, 2 * frames))
+
+
+def choose_num_modes(shapes: torch.Tensor, energy: float = AUTO_MODES_ENERGY) -> int:
+    """The number of principal modes of (F, P, 3) shapes about their mean that hold
+    ``energy`` of their variance, from 1 to :data:`MAX_AUTO_MODES`.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> modes = torch.randn(2, 8, 3, generator=g)
+        >>> shapes = torch.randn(8, 3, generator=g) + torch.einsum(
+        ...     "fk,kpd->fpd", torch.randn(50, 2, generator=g), modes)
+        >>> choose_num_modes(shapes)
+        2
+    """
+    frames = shapes.shape[0]
+    deviations = (shapes - shapes.mean(0)).reshape(frames, -1)
+    power = torch.linalg.svdvals(deviations).square()
+    share = power.cumsum(0) / power.sum().clamp(min=torch.finfo(power.dtype).tiny)
+    count = int((share < energy).sum()) + 1
+    return max(1, min(count, MAX_AUTO_MODES, len(power)))
+
+
+def fit(
+    tracks: torch.Tensor,
+    k: int | None = None,
+    visibility: torch.Tensor | None = None,
+    *,
+    gamma: float = 1e-3,
+    iterations: int = 30,
+    rank: int | None = None,
+    generator: torch.Generator | None = None,
+    progress: bool = False,
+) -> NRSfMResult:
+    r"""Every frame's 3D shape and camera from the 2D tracks of P points over F frames.
+
+    The method of the module docstring, with no option to tune per sequence: on the five
+    Akhter et al. benchmark sequences these defaults are the ones measured in the NR-SfM page
+    of the docs.
+
+    Args:
+        tracks: (F, P, 2) image points; NaN marks a missing entry (when ``visibility`` is
+            None).
+        k: K, the number of deformation modes; None chooses it (:func:`choose_num_modes`).
+        visibility: (F, P) weights in [0, 1], 0 for a missing entry; None takes 1 where both
+            coordinates of ``tracks`` are finite and 0 elsewhere.
+        gamma: the dimensionless ridge weight of the refinement (see :func:`fit_shape_model`).
+        iterations: the refinement's cost evaluations (each one solve of all frames).
+        rank: the factorisation's rank; default :math:`\min(3(K + 1), P - 1, 2F)`.
+        generator: the random generator of the factorisation's restarts (CPU); None seeds
+            one with 0, so the fit is deterministic.
+        progress: show a progress bar.
+
+    Returns:
+        :class:`NRSfMResult`.
+
+    Raises:
+        ShapeError: ``tracks`` is not (F, P, 2) or ``visibility`` not (F, P).
+        TypeError: a non-tensor, a non-floating dtype, or mixed dtypes or devices.
+        ValueError: a bad option, or non-finite visible points (with ``visibility`` given).
+
+    Example:
+        >>> from ttp.geometry import WeakPerspectiveCamera, random_rotation
+        >>> g = torch.Generator().manual_seed(0)
+        >>> kw = {"generator": g, "dtype": torch.float64}
+        >>> shapes = torch.randn(12, 3, **kw) + 0.3 * torch.randn(40, 1, 1, **kw) * torch.randn(
+        ...     12, 3, **kw)
+        >>> cam = WeakPerspectiveCamera(random_rotation(40, **kw),
+        ...                             torch.zeros(40, 2, dtype=torch.float64),
+        ...                             torch.ones(40, dtype=torch.float64))
+        >>> result = fit(cam.project(shapes), k=1, iterations=5)
+        >>> result.shapes.shape, result.num_modes
+        (torch.Size([40, 12, 3]), 1)
+    """
+    start = time.perf_counter()
+    if visibility is None and isinstance(tracks, torch.Tensor):
+        visibility = torch.isfinite(tracks).all(-1).to(tracks.dtype)
+    tracks, visibility = _check_points(tracks, visibility)
+    frames, points = visibility.shape
+    if k is not None:
+        k = _positive_int(k, "k", minimum=0)
+    if generator is None:
+        generator = torch.Generator().manual_seed(0)
+    if k is None:
+        probe_rank = rank or _default_rank(MAX_AUTO_MODES, frames, points)
+        seed = generator.get_state()
+        probe = rigid_factorization(tracks, visibility, rank=probe_rank, generator=generator)
+        generator.set_state(seed)
+        first = prior_free_shapes(
+            tracks, probe.rotation, probe.scale, probe.translation, visibility
+        ).shapes
+        k = choose_num_modes(first / probe.scale[:, None, None])
+    if rank is None:
+        rank = _default_rank(k, frames, points)
+    model, history = fit_shape_model(
+        tracks,
+        visibility,
+        num_modes=k,
+        iterations=iterations,
+        gamma=gamma,
+        rank=rank,
+        init="prior_free",
+        generator=generator,
+        progress=progress,
+    )
+    with torch.no_grad():
+        masked = torch.where(visibility[..., None] > 0, tracks, torch.zeros_like(tracks))
+        out = model.solve(masked, visibility)
+        final = prior_free_shapes(masked, out.rotation, out.scale, out.translation, visibility)
+    return NRSfMResult(
+        shapes=final.shapes,
+        shapes_camera=final.shapes_camera,
+        rotation=out.rotation,
+        translation=out.translation,
+        scale=out.scale,
+        coefficients=out.coefficients,
+        template=model.normalized_template().detach(),
+        basis=model.normalized_basis().detach(),
+        converged=out.converged,
+        num_modes=k,
+        rank=rank,
+        history=history,
+        seconds=time.perf_counter() - start,
+    )
