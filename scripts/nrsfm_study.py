@@ -119,11 +119,43 @@ def figure(records: list[dict], path: Path) -> None:
     atomic_save_figure(fig, path)
 
 
+def table(records: list[dict]) -> str:
+    """The reST list-table of the missing-data and noise runs, each with its ratio to the
+    complete tracks' e3D (the ``bmm`` part's run of the same sequence)."""
+    complete = {
+        r["sequence"]: r["e3d"]
+        for r in records
+        if r["kind"] == "none" and r["k"] == AUTHORS_K[r["sequence"]]
+    }
+    order = {"random": 0, "bursts": 1, "noise": 2}
+    columns = sorted({(r["kind"], r["level"]) for r in records if r["kind"] in order})
+    columns.sort(key=lambda c: (order[c[0]], c[1]))
+    heads = {"random": "random", "bursts": "bursts", "noise": "noise"}
+    lines = [".. list-table::", "   :header-rows: 1", "", "   * - sequence", "     - complete"]
+    lines += [f"     - {heads[k]} {level:g}" for k, level in columns]
+    for name in SEQUENCES:
+        if name not in complete:
+            continue
+        lines += [f"   * - {name}", f"     - {complete[name]:.4f}"]
+        for kind, level in columns:
+            found = [
+                r for r in records if (r["sequence"], r["kind"], r["level"]) == (name, kind, level)
+            ]
+            cell = (
+                f"{found[0]['e3d']:.4f} ({found[0]['e3d'] / complete[name]:.2f}x)"
+                if found
+                else "n/m"
+            )
+            lines.append(f"     - {cell}")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--part", choices=("bmm", "auto", "k", "missing"))
     parser.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=SEQUENCES)
     parser.add_argument("--figure", action="store_true", help="draw e3D against K")
+    parser.add_argument("--table", action="store_true", help="print the missing-data table")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args()
@@ -151,6 +183,8 @@ def main() -> None:
             atomic_write_text(text, log)
     if args.figure:
         figure(records, args.out / "e3d_against_k.png")
+    if args.table:
+        print(table(records))
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ from."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -60,6 +61,31 @@ def _impute_low_rank(
         if change <= 10 * torch.finfo(points2d.dtype).eps * scale:
             break
     return filled
+
+
+def _held_out_rank(
+    points2d: torch.Tensor,
+    visibility: torch.Tensor,
+    largest: int,
+    iterations: int,
+    generator: torch.Generator,
+    share: float = 0.1,
+) -> int:
+    """The imputation rank, from 3 to ``largest`` in steps of 3, whose EM fill predicts a
+    held-out ``share`` of the visible entries best (RMS error)."""
+    seen = visibility > 0
+    held = torch.rand(visibility.shape, generator=generator, dtype=points2d.dtype) < share
+    held = held.to(visibility.device) & seen
+    if not bool(held.any()):
+        return largest
+    train = torch.where(held, torch.zeros_like(visibility), visibility)
+    best, best_error = largest, math.inf
+    for rank in (*range(3, largest, 3), largest):
+        filled = _impute_low_rank(points2d, train, rank, iterations)
+        error = float((filled - points2d)[held].square().sum())
+        if error < best_error:
+            best, best_error = rank, error
+    return best
 
 
 def _metric_residuals(
@@ -228,8 +254,10 @@ def rigid_factorization(
     gives those frames unreliable cameras.
 
     Missing or down-weighted entries are filled first by EM for weighted low-rank
-    approximation: alternate a rank-:math:`r` SVD of the filled, centred matrix with refilling
-    the entries of visibility :math:`< 1` from it.
+    approximation: alternate a truncated SVD of the filled, centred matrix with refilling
+    the entries of visibility :math:`< 1` from it. The truncation rank is the one (from 3 to
+    :math:`r` in steps of 3) whose fill best predicts 10 % of the visible entries held out
+    (drawn from ``generator``): with occlusion bursts a fill at a high rank is far off.
 
     Args:
         points2d: (F, P, 2) image points (F images, P points). Entries with visibility 0 may
@@ -287,7 +315,14 @@ def rigid_factorization(
     with torch.no_grad():
         u = _masked(points2d.detach(), visibility.detach())
         v = visibility.detach()
-        filled = _impute_low_rank(u, v, rank, imputation_iters)
+        # with missing entries, a fill at the factorisation's rank can be far worse than a
+        # lower rank's (occlusion bursts): the fill's rank is the one that best predicts
+        # held-out visible entries
+        if bool((v < 1).any()):
+            fill_rank = _held_out_rank(u, v, rank, imputation_iters, generator)
+        else:
+            fill_rank = rank
+        filled = _impute_low_rank(u, v, fill_rank, imputation_iters)
         translation = filled.mean(1)
         matrix = (filled - translation[:, None]).transpose(1, 2).reshape(2 * frames, n)
         U, S, _ = torch.linalg.svd(matrix, full_matrices=False)
