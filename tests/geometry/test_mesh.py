@@ -36,6 +36,7 @@ from ttp.geometry import (
     mesh_edges,
     normalize_verts,
     save_mesh,
+    save_points,
     vertex_adjacency,
     vertex_normals,
 )
@@ -944,3 +945,23 @@ def test_split_faces_checks_its_arguments():
         split_faces(torch.tensor([[0, 1, 2]]), torch.tensor([[3, 4]]))
     with pytest.raises(TypeError, match="faces"):
         split_faces(torch.tensor([[0.0, 1, 2]]), torch.tensor([[3, 4, 5]]))
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj"])
+def test_save_points_reads_back_with_trimesh(tmp_path, suffix):
+    """A point cloud written by ``save_points`` is read back by trimesh (the reference reader)
+    with the same points in the same order."""
+    g = torch.Generator().manual_seed(0)
+    points = torch.randn(7, 3, generator=g, dtype=torch.float64)
+    path = tmp_path / f"cloud{suffix}"
+    save_points(path, points)
+    loaded = trimesh.load(path, process=False)
+    np.testing.assert_allclose(np.asarray(loaded.vertices), points.numpy(), rtol=1e-8)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]  # no temporary left
+
+
+def test_save_points_errors(tmp_path):
+    with pytest.raises(ValueError, match=r"\.ply or \.obj"):
+        save_points(tmp_path / "cloud.stl", torch.zeros(3, 3))
+    with pytest.raises(ShapeError, match="points"):
+        save_points(tmp_path / "cloud.ply", torch.zeros(3, 2))
