@@ -106,7 +106,7 @@ def _fixed_camera_basis(
     return template, basis.contiguous()
 
 
-def principal_modes(shapes: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _principal_modes(shapes: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(P, 3) the mean of (F, P, 3) shapes and (count, P, 3) the leading principal modes of
     their deviations from it (unit norm, in the order of their singular values)."""
     frames, n = shapes.shape[:2]
@@ -275,7 +275,7 @@ def fit_shape_model(
         schedule = "joint"
     elif init == "prior_free":
         shapes = prior_free_shapes(u, rigid.rotation, rigid.scale, rigid.translation, v).shapes
-        template, basis = principal_modes(shapes / rigid.scale[:, None, None], num_modes)
+        template, basis = _principal_modes(shapes / rigid.scale[:, None, None], num_modes)
         model = DeformableShapeModel(template, basis, solver=solver, gauge_fix=gauge_fix)
         schedule = "joint"
     else:
