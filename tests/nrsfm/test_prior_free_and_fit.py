@@ -139,4 +139,3 @@ def test_fit_bad_input() -> None:
         fit(u[..., :1])
     with pytest.raises(ValueError, match="visibility"):
         fit(u, 1, visibility=torch.ones(u.shape[:2], dtype=F64) * torch.tensor(float("nan")))
-
