@@ -1,8 +1,8 @@
 r"""Non-rigid structure from motion: shapes and cameras from 2D tracks, and the deformable
 shape model that TTP-style category models reuse.
 
-``fit(tracks, k=None, visibility=None)`` is the method with its defaults (see
-:mod:`ttp.nrsfm.pipeline`); the pieces it composes are public too:
+:func:`fit` ``(tracks, k=None, visibility=None)`` is the method with its defaults; the
+pieces it composes are public too, for users who build their own.
 
 The model is a template :math:`T` ``(P, 3)`` and a basis of :math:`K` modes :math:`B`
 ``(K, P, 3)``; every image (frame, instance) :math:`f` sees the shape
@@ -10,6 +10,9 @@ The model is a template :math:`T` ``(P, 3)`` and a basis of :math:`K` modes :mat
 :math:`u_{fi} = s_f (R_f X_{fi})_{xy} + t_f`.
 
 - :func:`rigid_factorization`: cameras and a rigid shape by factorisation with missing data.
+- :func:`prior_free_shapes`: for given cameras, the shapes of least nuclear norm that
+  reproduce the tracks (Dai, Li & He's prior-free method).
+- :func:`choose_num_modes`: K from the spectrum of a set of shapes.
 - :class:`DeformableShapeModel`: template and basis as parameters, with the gauge fixed; its
   ``solve(points2d, visibility)`` gives every image's camera and coefficients through
   :class:`~ttp.solvers.PoseDeformSolver`.

@@ -76,7 +76,7 @@ def _default_rank(num_modes: int, frames: int, points: int) -> int:
 
 def choose_num_modes(shapes: torch.Tensor, energy: float = AUTO_MODES_ENERGY) -> int:
     """The number of principal modes of (F, P, 3) shapes about their mean that hold
-    ``energy`` of their variance, from 1 to :data:`MAX_AUTO_MODES`.
+    ``energy`` of their variance, from 1 to 15 (``MAX_AUTO_MODES``).
 
     Example:
         >>> g = torch.Generator().manual_seed(0)
