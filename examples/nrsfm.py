@@ -12,7 +12,8 @@ file, a synthetic sequence (a turning camera looking at a low-rank deforming sha
 
 Output (``--out FILE.npz``): ``shapes`` (F, P, 3) each frame's shape in the object frame, in
 the units of W (scale applied, centroid removed); ``shapes_camera`` (F, P, 3) the same in the
-camera frame (x, y are W, z is depth); ``rotations`` (F, 3, 3), ``translations``, ``scales``,
+camera frame (x, y the fitted model's projections, W up to the residual; z the depth);
+``rotations`` (F, 3, 3), ``translations``, ``scales``,
 ``coefficients``, ``converged``, ``template``, ``basis``, the refinement's ``loss`` history,
 a JSON ``summary`` and, when S is given, ``e3d`` and ``e3d_camera``
 (``ttp.metrics.nrsfm_error``), which are also printed. ``--points-dir DIR`` also writes a

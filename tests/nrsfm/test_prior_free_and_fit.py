@@ -131,6 +131,24 @@ def test_fit_recovers_a_deforming_sequence_with_missing_entries() -> None:
     assert len(result.history.loss) == 10 and result.seconds > 0
 
 
+def test_fit_shapes_take_the_models_projections_not_the_noise() -> None:
+    """With Gaussian noise on the tracks, the returned shapes' x, y are the refined model's
+    projections (not the noisy points), and the shapes are closer to the truth than the
+    prior-free shapes that reproduce the noisy points for the same cameras."""
+    u, shapes, cam = _sequence(frames=80, points=20)
+    truth = cam.scale[:, None, None] * (shapes - shapes.mean(1, keepdim=True))
+    g = torch.Generator().manual_seed(3)
+    extent = (u - u.mean(1, keepdim=True)).square().sum(-1).mean().sqrt()
+    noisy = u + 0.05 * extent * torch.randn(u.shape, generator=g, dtype=F64)
+    result = fit(noisy, 2, iterations=10)
+    assert bool(result.converged.all())
+    xy = result.shapes_camera[..., :2]
+    assert (xy - noisy).square().mean() > 0.25 * (u - noisy).square().mean()  # not the data
+    exact = prior_free_shapes(noisy, result.rotation, result.scale, result.translation)
+    assert torch.allclose(exact.shapes_camera[..., :2], noisy, atol=1e-6)
+    assert float(nrsfm_error(result.shapes, truth)) < 0.9 * float(nrsfm_error(exact.shapes, truth))
+
+
 def test_fit_bad_input() -> None:
     u, _, _ = _sequence(frames=10)
     with pytest.raises(ValueError, match="k"):

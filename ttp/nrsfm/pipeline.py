@@ -7,7 +7,9 @@ r"""``fit(tracks)``: NR-SfM with one set of defaults, from 2D tracks to shapes a
 3. Their mean and K leading principal modes start :func:`fit_shape_model`
    (``init="prior_free"``), which refines template and basis, and so every frame's camera,
    through :class:`~ttp.solvers.PoseDeformSolver`.
-4. :func:`prior_free_shapes` once more, for the refined cameras, gives the shapes returned.
+4. :func:`prior_free_shapes` once more, for the refined cameras and with the refined model's
+   projections in place of the tracks (so noise and missing entries take the model's
+   estimate), gives the shapes returned.
 
 Without ``k``, K is the number of principal modes that hold 99% of the variance of the
 step-2 shapes about their mean (computed at the rank of K = 15, capped at 15).
@@ -40,8 +42,9 @@ class NRSfMResult:
     Attributes:
         shapes: (F, P, 3) each frame's shape in the object frame, in the units of the points
             (scale applied, each frame's centroid removed).
-        shapes_camera: (F, P, 3) the same in the camera frame: x, y the image points (where
-            visible), z the depth.
+        shapes_camera: (F, P, 3) the same in the camera frame: x, y the refined model's
+            projections (the image points up to the fit's residual; a frame whose final
+            solve did not converge keeps its visible image points), z the depth.
         rotation: (F, 3, 3) object-to-camera rotations.
         translation: (F, 2) translations, in the units of the points.
         scale: (F,) scales.
@@ -179,7 +182,11 @@ def fit(
     with torch.no_grad():
         masked = torch.where(visibility[..., None] > 0, tracks, torch.zeros_like(tracks))
         out = model.solve(masked, visibility)
-        final = prior_free_shapes(masked, out.rotation, out.scale, out.translation, visibility)
+        # the refined model's projections are the estimate of the noise-free tracks, missing
+        # entries included; a frame whose solve failed keeps its own visible points
+        denoised = torch.where(out.converged[:, None, None], out.projected, masked)
+        seen = torch.where(out.converged[:, None], torch.ones_like(visibility), visibility)
+        final = prior_free_shapes(denoised, out.rotation, out.scale, out.translation, seen)
     return NRSfMResult(
         shapes=final.shapes,
         shapes_camera=final.shapes_camera,
