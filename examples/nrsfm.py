@@ -18,7 +18,8 @@ camera frame (x, y the fitted model's projections, W up to the residual; z the d
 a JSON ``summary`` and, when S is given, ``e3d`` and ``e3d_camera``
 (``ttp.metrics.nrsfm_error``), which are also printed. ``--points-dir DIR`` also writes a
 point cloud per frame (``frame_0000.ply``, or ``.obj`` with ``--points-format obj``);
-``--png-dir DIR`` a picture per ``--png-every`` frames.
+``--png-dir DIR`` a picture per ``--png-every`` frames, ``--gif FILE.gif`` an animation of
+the same frames.
 
 Run:
     python examples/nrsfm.py ../shared/data/nrsfm/stretch.mat --k 11 --out results/stretch.npz
@@ -55,6 +56,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--points-dir", type=Path, default=None, help="a point cloud per frame")
     parser.add_argument("--points-format", choices=("ply", "obj"), default="ply")
     parser.add_argument("--png-dir", type=Path, default=None, help="pictures of the frames")
+    parser.add_argument("--gif", type=Path, default=None, help="an animation, FILE.gif")
     parser.add_argument("--png-every", type=int, default=10, help="picture every N-th frame")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -64,11 +66,13 @@ def parse_args() -> argparse.Namespace:
     args = parser.parse_args()
     if args.out is not None and args.out.suffix != ".npz":  # np.savez would append it
         args.out = args.out.with_name(args.out.name + ".npz")
-    for name in ("out", "points_dir", "png_dir"):  # before any work
+    if args.gif is not None and args.gif.suffix.lower() != ".gif":
+        parser.error(f"--gif: expected a FILE.gif, got {str(args.gif)!r}")
+    for name in ("out", "gif", "points_dir", "png_dir"):  # before any work
         path = getattr(args, name)
         if path is not None:
             try:
-                check_writable_directory(path.parent if name == "out" else path)
+                check_writable_directory(path.parent if name in ("out", "gif") else path)
             except OSError as error:
                 parser.error(f"--{name.replace('_', '-')}: {error}")
     if args.png_every < 1:
@@ -111,23 +115,52 @@ def read_input(args: argparse.Namespace) -> tuple[str, np.ndarray, np.ndarray | 
     return args.input.stem, tracks.points2d(), tracks.shapes()
 
 
-def save_pictures(shapes: torch.Tensor, directory: Path, every: int) -> None:
-    """A front and a side view of every ``every``-th frame's object-frame shape."""
+def frame_figure(shapes: torch.Tensor, f: int, lo: float, hi: float):
+    """A front and a side view of frame ``f``'s object-frame shape, on axes ``[lo, hi]``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, axes = plt.subplots(1, 2, figsize=(6, 3))
+    views = (((0, 1), "front (x, y)"), ((2, 1), "side (z, y)"))
+    for ax, ((i, j), title) in zip(axes, views, strict=True):
+        ax.scatter(shapes[f, :, i], -shapes[f, :, j], s=8)
+        ax.set(xlim=(lo, hi), ylim=(lo, hi), aspect="equal", title=title, xticks=[], yticks=[])
+    fig.suptitle(f"frame {f}")
+    return fig
+
+
+def save_pictures(shapes: torch.Tensor, directory: Path, every: int) -> None:
+    """A picture of every ``every``-th frame, ``directory/frame_0000.png`` and so on."""
+    import matplotlib.pyplot as plt
+
     lo, hi = float(shapes.min()), float(shapes.max())
     for f in range(0, shapes.shape[0], every):
-        fig, axes = plt.subplots(1, 2, figsize=(6, 3))
-        views = (((0, 1), "front (x, y)"), ((2, 1), "side (z, y)"))
-        for ax, ((i, j), title) in zip(axes, views, strict=True):
-            ax.scatter(shapes[f, :, i], -shapes[f, :, j], s=8)
-            ax.set(xlim=(lo, hi), ylim=(lo, hi), aspect="equal", title=title, xticks=[], yticks=[])
-        fig.suptitle(f"frame {f}")
+        fig = frame_figure(shapes, f, lo, hi)
         atomic_save_figure(fig, directory / f"frame_{f:04d}.png")
         plt.close(fig)
+
+
+def save_animation(shapes: torch.Tensor, path: Path, every: int) -> None:
+    """The pictures of :func:`save_pictures` as one looping GIF, 10 pictures a second."""
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    lo, hi = float(shapes.min()), float(shapes.max())
+    pictures = []
+    for f in range(0, shapes.shape[0], every):
+        fig = frame_figure(shapes, f, lo, hi)
+        fig.canvas.draw()
+        pictures.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())).convert("RGB"))
+        plt.close(fig)
+    atomic_write(
+        path,
+        lambda file: pictures[0].save(
+            file, format="GIF", save_all=True, append_images=pictures[1:], duration=100, loop=0
+        ),
+        binary=True,
+    )
 
 
 def main() -> None:
@@ -201,6 +234,9 @@ def main() -> None:
     if args.png_dir is not None:
         save_pictures(result.shapes.cpu(), args.png_dir, args.png_every)
         print(f"wrote pictures to {args.png_dir}")
+    if args.gif is not None:
+        save_animation(result.shapes.cpu(), args.gif, args.png_every)
+        print(f"wrote {args.gif}")
 
 
 if __name__ == "__main__":

@@ -100,6 +100,8 @@ def test_npz_input_and_bad_input(tmp_path: Path) -> None:
         bad = _run(str(tmp_path / name))
         assert bad.returncode != 0 and name in bad.stderr, bad.stderr
         assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    bad = _run(str(tmp_path / "tracks.npz"), "--gif", str(tmp_path / "frames.png"))
+    assert bad.returncode != 0 and "--gif: expected a FILE.gif" in bad.stderr
 
 
 def test_out_writes_exactly_the_path_it_prints(tmp_path: Path) -> None:
@@ -128,7 +130,8 @@ def test_csv_input_chosen_k_and_per_frame_outputs(tmp_path: Path) -> None:
     out_path = tmp_path / "out.npz"
     result = _run(str(tmp_path / "tracks.csv"), "--iterations", "3", "--out", str(out_path),
                   "--points-dir", str(tmp_path / "clouds"), "--points-format", "obj",
-                  "--png-dir", str(tmp_path / "png"), "--png-every", "6")  # fmt: skip
+                  "--png-dir", str(tmp_path / "png"), "--png-every", "6",
+                  "--gif", str(tmp_path / "frames.gif"))  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert "1 missing" in result.stdout and "(chosen)" in result.stdout
     with np.load(out_path) as data:
@@ -142,3 +145,8 @@ def test_csv_input_chosen_k_and_per_frame_outputs(tmp_path: Path) -> None:
         "frame_0000.png",
         "frame_0006.png",
     ]
+    from PIL import Image
+
+    with Image.open(tmp_path / "frames.gif") as gif:  # the same two frames, animated
+        assert gif.format == "GIF" and gif.n_frames == 2
+    assert not list(tmp_path.glob(".*.tmp"))
