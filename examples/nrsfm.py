@@ -75,8 +75,10 @@ def parse_args() -> argparse.Namespace:
                 check_writable_directory(path.parent if name in ("out", "gif") else path)
             except OSError as error:
                 parser.error(f"--{name.replace('_', '-')}: {error}")
-    if args.png_every < 1:
-        parser.error(f"--png-every: expected a positive int, got {args.png_every}")
+    for name, least in (("png_every", 1), ("threads", 1), ("frames", 2), ("points", 4)):
+        value = getattr(args, name)
+        if value is not None and value < least:
+            parser.error(f"--{name.replace('_', '-')}: expected an int >= {least}, got {value}")
     return args
 
 
@@ -206,6 +208,7 @@ def main() -> None:
         "missing": missing,
         "k": result.num_modes,
         "rank": result.rank,
+        "iterations": len(result.history.loss),
         "seconds": round(result.seconds, 2),
         "threads": torch.get_num_threads(),
         "loss": result.history.loss[-1],

@@ -36,6 +36,9 @@ def _check_outputs(path: Path, frames: int, points: int, k: int) -> dict[str, np
     rotated = out["shapes"] @ out["rotations"].transpose(0, 2, 1)
     centred = out["shapes_camera"] - out["shapes_camera"].mean(1, keepdims=True)
     assert np.allclose(rotated, centred, atol=1e-9)
+    summary = json.loads(str(out["summary"]))  # the keys other people's scripts read
+    assert {"sequence", "frames", "points", "k", "iterations", "seconds", "loss"} <= set(summary)
+    assert summary["k"] == k and (summary["frames"], summary["points"]) == (frames, points)
     return out
 
 
@@ -102,6 +105,9 @@ def test_npz_input_and_bad_input(tmp_path: Path) -> None:
         assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     bad = _run(str(tmp_path / "tracks.npz"), "--gif", str(tmp_path / "frames.png"))
     assert bad.returncode != 0 and "--gif: expected a FILE.gif" in bad.stderr
+    for option, value, least in (("--threads", "0", 1), ("--frames", "1", 2), ("--points", "3", 4)):
+        bad = _run(option, value)
+        assert bad.returncode != 0 and f"{option}: expected an int >= {least}" in bad.stderr
 
 
 def test_out_writes_exactly_the_path_it_prints(tmp_path: Path) -> None:

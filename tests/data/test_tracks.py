@@ -36,7 +36,12 @@ def test_npz_round_trip_and_missing_ground_truth(tmp_path):
     [
         ("tracks.txt", b"W", "expected a .mat, .npz, .npy, .csv"),
         ("bad.csv", b"frame,point,x,y\n0,1,2\n", "bad.csv:2: expected 4 columns"),
-        ("words.csv", b"frame,point,x,y\n0,1,a,b\n", "words.csv:2: expected numbers"),
+        ("words.csv", b"frame,point,x,y\n0,1,a,b\n", "words.csv:2: expected integer frame"),
+        ("frac.csv", b"frame,point,x,y\n0,1.7,1,2\n", "frac.csv:2: expected integer frame"),
+        ("inf.csv", b"frame,point,x,y\n0,1,1,2\ninf,1,1,2\n", "inf.csv:3: expected integer"),
+        ("twice.csv", b"0,1,1,2\n0,1,3,4\n", "twice.csv:2: frame 0, point 1 given twice"),
+        ("binary.csv", b"\xff\xfe\x00garbage", "binary.csv: not a readable CSV"),
+        ("text.npz", None, "text.npz: expected W of numbers"),
         ("empty.csv", b"frame,point,x,y\n", "no observations"),
         ("garbage.npy", b"not numpy", "not a readable .npy"),
         ("garbage.npz", b"not a zip", "not a .npz archive"),
@@ -44,7 +49,10 @@ def test_npz_round_trip_and_missing_ground_truth(tmp_path):
     ],
 )
 def test_bad_files_are_named(tmp_path, name, content, message):
-    (tmp_path / name).write_bytes(content)
+    if content is None:  # an array of strings
+        np.savez(tmp_path / name, W=np.array([["a", "b"], ["c", "d"]]))
+    else:
+        (tmp_path / name).write_bytes(content)
     with pytest.raises(ValueError, match=message) as error:
         load_tracks(tmp_path / name)
     assert name in str(error.value)
@@ -82,6 +90,7 @@ def test_point_row_layouts_and_csv_agree(tmp_path):
         for p in range(4)
     ]
     del lines[1 * 4 + 2]  # frame 1, point 2: missing
+    lines[0] = lines[0].replace("0,0,", "0.0,0,", 1)  # an integral label written as a float
     (tmp_path / "rows.csv").write_text("frame,point,x,y\n" + "\n".join(reversed(lines)) + "\n")
     for name in ("rows.npz", "rows.npy", "rows.csv"):
         tracks = load_tracks(tmp_path / name)

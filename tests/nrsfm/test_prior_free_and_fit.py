@@ -153,7 +153,34 @@ def test_fit_bad_input() -> None:
     u, _, _ = _sequence(frames=10)
     with pytest.raises(ValueError, match="k"):
         fit(u, k=-1)
-    with pytest.raises(ShapeError, match="points2d"):
+    with pytest.raises(ShapeError, match="tracks"):
         fit(u[..., :1])
     with pytest.raises(ValueError, match="visibility"):
         fit(u, 1, visibility=torch.ones(u.shape[:2], dtype=F64) * torch.tensor(float("nan")))
+    with pytest.raises(ShapeError, match="tracks: expected at least 2 frames of 4 points"):
+        fit(u[:, :3])
+    with pytest.raises(ShapeError, match="tracks: expected at least 2 frames"):
+        fit(u[:1])
+    with pytest.raises(ValueError, match=r"k: expected at most min\(F, 3P\) = 10"):
+        fit(u, 11)
+    with pytest.raises(TypeError, match="generator"):
+        fit(u, 1, generator=0)
+    for option, value in (("gamma", -1.0), ("iterations", 0), ("rank", 2)):
+        with pytest.raises(ValueError, match=option):
+            fit(u, 1, **{option: value})
+    with pytest.raises(ValueError, match="tracks: expected finite"):
+        fit(u.clone().fill_(float("inf")), 1, torch.ones(u.shape[:2], dtype=F64))
+    with pytest.raises(ValueError, match="energy"):
+        choose_num_modes(u.new_zeros(10, 15, 3), energy=1.5)
+    with pytest.raises(ShapeError, match="shapes"):
+        choose_num_modes(u)
+
+
+def test_fit_takes_a_bool_or_float32_visibility() -> None:
+    """A bool mask is 0/1 weights and a float32 one is cast (the library's rule for
+    secondary inputs): both give the result of the float64 mask."""
+    u, _, _ = _sequence(frames=20)
+    ones = torch.ones(u.shape[:2], dtype=F64)
+    reference = fit(u, 1, ones, iterations=2).shapes
+    for mask in (ones.bool(), ones.float()):
+        assert torch.equal(fit(u, 1, mask, iterations=2).shapes, reference)

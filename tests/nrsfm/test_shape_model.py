@@ -142,7 +142,7 @@ def test_metric_upgrade_jacobian_matches_autograd() -> None:
     [
         ((torch.zeros(5, 10, 3, dtype=F64),), {}, ShapeError, "points2d"),
         ((torch.zeros(5, 10, 2, dtype=F64), torch.ones(5, 9, dtype=F64)), {}, ShapeError, "visib"),
-        ((torch.zeros(5, 10, 2, dtype=F64), torch.ones(5, 10)), {}, TypeError, "visibility"),
+        ((torch.zeros(5, 10, 2, dtype=F64), torch.ones(5, 10).long()), {}, TypeError, "visib"),
         ((torch.zeros(5, 10, 2, dtype=torch.int64),), {}, TypeError, "points2d"),
         (([[0.0, 1.0]],), {}, TypeError, "points2d"),
         ((torch.zeros(5, 10, 2, dtype=F64),), {"rank": 2}, ValueError, "rank"),

@@ -5,7 +5,9 @@ entry) and optionally the ground truth ``S`` (3F x P, frame ``f`` is rows ``3f .
 a ``.mat`` file (the sequences of Akhter et al.) or a ``.npz`` archive. The point-row layout of
 the rest of the library, ``W`` of shape (F, P, 2) (and ``S`` (F, P, 3)), is read as well, from
 ``.npz``, ``.npy`` (the array is ``W``) or ``.csv`` (one row per observation:
-``frame,point,x,y``; an observation not listed, or with an empty or NaN coordinate, is missing).
+``frame,point,x,y``; an observation not listed, or with an empty or NaN coordinate, is missing;
+frames and points are numbered in the order of their sorted distinct labels, so a label that
+has no row at all is not a frame or point of the result).
 """
 
 from __future__ import annotations
@@ -54,26 +56,44 @@ class Tracks:
 SUFFIXES = (".mat", ".npz", ".npy", ".csv")
 
 
+def _label(cell: str) -> int:
+    """A frame or point label: an integer, written as one ("3") or as a float ("3.0")."""
+    value = float(cell)
+    if not value.is_integer():  # 1.7, inf and nan are not labels
+        raise ValueError(cell)
+    return int(value)
+
+
 def _read_csv(path: Path) -> np.ndarray:
     """(2F, P) W from ``frame,point,x,y`` rows (a header row allowed); frames and points are
     numbered by their sorted distinct labels."""
     import csv
 
-    rows = []
-    with path.open(newline="") as handle:
-        for number, row in enumerate(csv.reader(handle), 1):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            if len(row) != 4:
-                raise ValueError(f"{path}:{number}: expected 4 columns frame,point,x,y")
-            try:
-                frame, point = int(float(row[0])), int(float(row[1]))
-                x, y = (float(c) if c.strip() else np.nan for c in row[2:])
-            except ValueError:
-                if rows or number > 1:
-                    raise ValueError(f"{path}:{number}: expected numbers, got {row}") from None
-                continue  # the header
-            rows.append((frame, point, x, y))
+    rows, seen = [], set()
+    try:
+        with path.open(newline="") as handle:
+            lines = list(enumerate(csv.reader(handle), 1))
+    except (UnicodeDecodeError, csv.Error) as error:
+        raise ValueError(f"{path}: not a readable CSV file ({error})") from None
+    for number, row in lines:
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        if len(row) != 4:
+            raise ValueError(f"{path}:{number}: expected 4 columns frame,point,x,y")
+        try:
+            frame, point = _label(row[0]), _label(row[1])
+            x, y = (float(c) if c.strip() else np.nan for c in row[2:])
+        except ValueError:
+            if rows or number > 1:
+                raise ValueError(
+                    f"{path}:{number}: expected integer frame and point labels and numbers "
+                    f"x, y, got {row}"
+                ) from None
+            continue  # the header
+        if (frame, point) in seen:
+            raise ValueError(f"{path}:{number}: frame {frame}, point {point} given twice")
+        seen.add((frame, point))
+        rows.append((frame, point, x, y))
     if not rows:
         raise ValueError(f"{path}: no observations (rows frame,point,x,y)")
     table = np.asarray(rows, dtype=np.float64)
@@ -87,7 +107,10 @@ def _read_csv(path: Path) -> np.ndarray:
 
 def _as_matrix(array: np.ndarray, dim: int, name: str, path: Path) -> np.ndarray:
     """The (dim F, P) benchmark layout of a (dim F, P) or (F, P, dim) array."""
-    array = np.asarray(array, dtype=np.float64)
+    try:
+        array = np.asarray(array, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: expected {name} of numbers ({error})") from None
     if array.ndim == 3 and array.shape[2] == dim:
         return array.transpose(0, 2, 1).reshape(dim * array.shape[0], array.shape[1])
     if array.ndim == 2 and array.shape[0] % dim == 0:

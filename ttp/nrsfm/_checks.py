@@ -4,24 +4,29 @@ from __future__ import annotations
 
 import torch
 
-from ttp.geometry.validation import check_tensor
+from ttp.geometry.validation import as_dtype_of, check_tensor
 
 
-def _check_points(points2d: object, visibility: object | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Check ``points2d`` (F, P, 2) and ``visibility`` (F, P); return visibility (ones if None)."""
-    sizes = check_tensor(points2d, "points2d", ("F", "P", 2))
+def _check_points(
+    points2d: object, visibility: object | None, name: str = "points2d"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Check ``points2d`` (F, P, 2) (called ``name`` in errors) and ``visibility`` (F, P; a
+    bool or other floating mask is cast to the points' dtype); return visibility (ones if
+    None)."""
+    sizes = check_tensor(points2d, name, ("F", "P", 2))
     if visibility is None:
         return points2d, points2d.new_ones(sizes["F"], sizes["P"])
+    visibility = as_dtype_of(visibility, points2d)
     check_tensor(visibility, "visibility", ("F", "P"), sizes=sizes)
     if visibility.dtype != points2d.dtype or visibility.device != points2d.device:
         raise TypeError(
-            f"visibility: expected dtype {points2d.dtype} on {points2d.device} like points2d, "
+            f"visibility: expected dtype {points2d.dtype} on {points2d.device} like {name}, "
             f"got {visibility.dtype} on {visibility.device}"
         )
     return points2d, visibility
 
 
-def _check_values(points2d: torch.Tensor, visibility: torch.Tensor) -> None:
+def _check_values(points2d: torch.Tensor, visibility: torch.Tensor, name: str = "points2d") -> None:
     """Value checks at the (non-hot-path) fitting entries: finite visible points, v in [0, 1].
     Points with visibility 0 may hold anything (NaN included): they are never read."""
     if not bool(torch.isfinite(visibility).all()):
@@ -30,7 +35,7 @@ def _check_values(points2d: torch.Tensor, visibility: torch.Tensor) -> None:
         raise ValueError("visibility: expected values in [0, 1]")
     seen = visibility > 0
     if not bool(torch.isfinite(points2d[seen]).all()):
-        raise ValueError("points2d: expected finite values where visibility > 0, got NaN or Inf")
+        raise ValueError(f"{name}: expected finite values where visibility > 0, got NaN or Inf")
 
 
 def _positive_int(value: object, name: str, minimum: int = 1) -> int:

@@ -22,7 +22,9 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import _check_points, _positive_int
+from ttp.geometry.validation import ShapeError, check_tensor
+
+from ._checks import _check_points, _check_values, _masked, _positive_int
 from .factorization import rigid_factorization
 from .fitting import FitHistory, fit_shape_model
 from .prior_free import prior_free_shapes
@@ -81,6 +83,18 @@ def choose_num_modes(shapes: torch.Tensor, energy: float = AUTO_MODES_ENERGY) ->
     """The number of principal modes of (F, P, 3) shapes about their mean that hold
     ``energy`` of their variance, from 1 to 15 (``MAX_AUTO_MODES``).
 
+    Args:
+        shapes: (F, P, 3) shapes (e.g. :func:`prior_free_shapes`, divided by the scales).
+        energy: the share of the variance to hold, in (0, 1].
+
+    Returns:
+        K, from 1 to 15.
+
+    Raises:
+        ShapeError: ``shapes`` is not (F, P, 3).
+        TypeError: a non-tensor or a non-floating dtype.
+        ValueError: ``energy`` outside (0, 1], or non-finite shapes.
+
     Example:
         >>> g = torch.Generator().manual_seed(0)
         >>> modes = torch.randn(2, 8, 3, generator=g)
@@ -89,6 +103,11 @@ def choose_num_modes(shapes: torch.Tensor, energy: float = AUTO_MODES_ENERGY) ->
         >>> choose_num_modes(shapes)
         2
     """
+    check_tensor(shapes, "shapes", ("F", "P", 3))
+    if isinstance(energy, bool) or not isinstance(energy, (int, float)) or not 0 < energy <= 1:
+        raise ValueError(f"energy: expected a float in (0, 1], got {energy!r}")
+    if not bool(torch.isfinite(shapes).all()):
+        raise ValueError("shapes: expected finite values, got NaN or Inf")
     frames = shapes.shape[0]
     deviations = (shapes - shapes.mean(0)).reshape(frames, -1)
     power = torch.linalg.svdvals(deviations).square()
@@ -118,11 +137,12 @@ def fit(
         tracks: (F, P, 2) image points; NaN marks a missing entry (when ``visibility`` is
             None).
         k: K, the number of deformation modes; None chooses it (:func:`choose_num_modes`).
-        visibility: (F, P) weights in [0, 1], 0 for a missing entry; None takes 1 where both
+        visibility: (F, P) weights in [0, 1], 0 for a missing entry (a bool mask is 0/1,
+            another floating dtype is cast to the tracks'); None takes 1 where both
             coordinates of ``tracks`` are finite and 0 elsewhere.
         gamma: the dimensionless ridge weight of the refinement (see :func:`fit_shape_model`).
         iterations: the refinement's cost evaluations (each one solve of all frames).
-        rank: the factorisation's rank; default :math:`\min(3(K + 1), P - 1, 2F)`.
+        rank: the factorisation's rank; default :math:`\max(3, \min(3(K + 1), P - 1, 2F))`.
         generator: the random generator of the factorisation's restarts (CPU); None seeds
             one with 0, so the fit is deterministic.
         progress: show a progress bar.
@@ -131,9 +151,12 @@ def fit(
         :class:`NRSfMResult`.
 
     Raises:
-        ShapeError: ``tracks`` is not (F, P, 2) or ``visibility`` not (F, P).
-        TypeError: a non-tensor, a non-floating dtype, or mixed dtypes or devices.
-        ValueError: a bad option, or non-finite visible points (with ``visibility`` given).
+        ShapeError: ``tracks`` is not (F, P, 2) with F >= 2 and P >= 4, or ``visibility``
+            not (F, P).
+        TypeError: a non-tensor, a non-floating dtype, mixed devices, or a ``generator``
+            that is not a :class:`torch.Generator`.
+        ValueError: a bad option (``k`` above min(F, 3P) included), or non-finite visible
+            points (with ``visibility`` given), or visibilities outside [0, 1].
 
     Example:
         >>> from ttp.geometry import WeakPerspectiveCamera, random_rotation
@@ -151,12 +174,29 @@ def fit(
     start = time.perf_counter()
     if visibility is None and isinstance(tracks, torch.Tensor):
         visibility = torch.isfinite(tracks).all(-1).to(tracks.dtype)
-    tracks, visibility = _check_points(tracks, visibility)
+    tracks, visibility = _check_points(tracks, visibility, "tracks")
     frames, points = visibility.shape
+    if frames < 2 or points < 4:
+        raise ShapeError(
+            f"tracks: expected at least 2 frames of 4 points (F >= 2, P >= 4), got "
+            f"{tuple(tracks.shape)}"
+        )
+    _check_values(tracks, visibility, "tracks")
     if k is not None:
         k = _positive_int(k, "k", minimum=0)
+        if k > min(frames, 3 * points):
+            raise ValueError(
+                f"k: expected at most min(F, 3P) = {min(frames, 3 * points)} modes, got {k}"
+            )
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma >= 0:
+        raise ValueError(f"gamma: expected a non-negative float, got {gamma!r}")
+    iterations = _positive_int(iterations, "iterations")
+    if rank is not None:
+        _positive_int(rank, "rank", minimum=3)
     if generator is None:
         generator = torch.Generator().manual_seed(0)
+    elif not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator: expected a torch.Generator, got {type(generator).__name__}")
     if k is None:
         probe_rank = rank or _default_rank(MAX_AUTO_MODES, frames, points)
         seed = generator.get_state()
@@ -180,7 +220,7 @@ def fit(
         progress=progress,
     )
     with torch.no_grad():
-        masked = torch.where(visibility[..., None] > 0, tracks, torch.zeros_like(tracks))
+        masked = _masked(tracks, visibility)
         out = model.solve(masked, visibility)
         # the refined model's projections are the estimate of the noise-free tracks, missing
         # entries included; a frame whose solve failed keeps its own visible points
