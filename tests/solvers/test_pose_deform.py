@@ -825,3 +825,49 @@ def test_error_types_and_values(inputs, name, make, error, match):
 def test_error_gamma(inputs, gamma, error, match):
     with pytest.raises(error, match=match):
         PoseDeformSolver(gamma=gamma)(*inputs.inputs())
+
+
+# ----------------------------------------------------------------------------------------------
+# warm start
+# ----------------------------------------------------------------------------------------------
+
+
+def test_warm_start_reaches_the_same_minimum_in_fewer_iterations():
+    """From a previous solve of slightly moved inputs (an outer optimisation's step), the
+    solve reaches the minimum of the cold start, with its gradients, in fewer iterations; from
+    its own solution it stops at once."""
+    p = small(batch=6, noise=0.02, k=3, seed=5)
+    u, T, basis, v = p.inputs()
+    solver = PoseDeformSolver(gamma=0.01)
+    previous = solver(u, T, basis, v)
+    moved = basis + 0.02 * torch.randn(basis.shape, generator=torch.Generator().manual_seed(1),
+                                       dtype=F64)  # fmt: skip
+    moved.requires_grad_(True)
+    cold = solver(u, T, moved, v)
+    warm = solver(u, T, moved, v, initial=previous)
+    assert bool(cold.converged.all()) and bool(warm.converged.all())
+    torch.testing.assert_close(warm.cost, cold.cost, rtol=1e-9, atol=1e-14)
+    torch.testing.assert_close(warm.coefficients, cold.coefficients, rtol=1e-6, atol=1e-8)
+    assert int(warm.iterations.sum()) < int(cold.iterations.sum())
+    (g_cold,) = torch.autograd.grad(cold.cost.sum(), moved)
+    (g_warm,) = torch.autograd.grad(warm.cost.sum(), moved)
+    torch.testing.assert_close(g_warm, g_cold, rtol=1e-6, atol=1e-9)
+    again = solver(u, T, moved.detach(), v, initial=warm)
+    assert int(again.iterations.max()) <= 1
+
+
+def test_warm_start_bad_input():
+    p = small(batch=3, k=2)
+    u, T, basis, v = p.inputs()
+    out = PoseDeformSolver(gamma=0.01)(u, T, basis, v)
+    with pytest.raises(TypeError, match="initial: expected a SolverOutput"):
+        PoseDeformSolver()(u, T, basis, v, initial=(out.rotation, out.translation))
+    with pytest.raises(ShapeError, match=r"initial\.rotation"):
+        PoseDeformSolver()(u[:2], T, basis, v[:2], initial=out)
+    with pytest.raises(ShapeError, match=r"initial\.coefficients"):
+        PoseDeformSolver()(u, T, basis[:1], v, initial=out)
+    with pytest.raises(ValueError, match='initial: a warm start needs method="joint"'):
+        PoseDeformSolver(method="alternate")(u, T, basis, v, initial=out)
+    bad = dataclasses.replace(out, scale=out.scale * float("nan"))
+    with pytest.raises(ValueError, match="initial: expected finite"):
+        PoseDeformSolver()(u, T, basis, v, initial=bad)

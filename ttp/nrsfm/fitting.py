@@ -295,9 +295,13 @@ def fit_shape_model(
                 model.add_modes(_lifted_residual_modes(out, u, v, count - model.num_modes))
         params = [model.template, model.basis]
         evaluations = 0
+        # each evaluation's solve starts from the last one's solution (the parameters move
+        # little between evaluations): the same minima in about half the iterations
+        last: list = [None]
 
-        def loss_fn() -> torch.Tensor:
-            out = model.solve(u, v)
+        def loss_fn(last: list = last) -> torch.Tensor:
+            out = model.solve(u, v, initial=last[0])
+            last[0] = out
             loss = out.cost.sum() / total
             if camera_prior:
                 prior = (out.rotation - rigid.rotation).square().sum((1, 2)).mean()

@@ -193,13 +193,21 @@ class DeformableShapeModel(nn.Module):
         """
         return _normalized_basis(self.basis, self.normalized_template(), self.gauge_fix)
 
-    def solve(self, points2d: torch.Tensor, visibility: torch.Tensor | None = None) -> SolverOutput:
+    def solve(
+        self,
+        points2d: torch.Tensor,
+        visibility: torch.Tensor | None = None,
+        *,
+        initial: SolverOutput | None = None,
+    ) -> SolverOutput:
         """Solve every image's camera and coefficients (differentiable in the parameters).
 
         Args:
             points2d: (B, P, 2) image points; entries with visibility 0 may hold anything (NaN
                 included): they are replaced by 0 before the solve, so they receive no gradient.
             visibility: (B, P) weights in [0, 1], or None for all ones.
+            initial: a previous solve's output to start from (see
+                :class:`~ttp.solvers.PoseDeformSolver`), or None.
 
         Returns:
             The solver's :class:`~ttp.solvers.SolverOutput` for the normalised template
@@ -209,7 +217,9 @@ class DeformableShapeModel(nn.Module):
             points2d, visibility = _check_points(points2d, visibility)
             points2d = _masked(points2d, visibility)
         basis = self.normalized_basis() if self.num_modes else None
-        return self.solver(points2d, self.normalized_template(), basis, visibility)
+        if initial is None:  # a solver of another kind (e.g. a user's) need not take it
+            return self.solver(points2d, self.normalized_template(), basis, visibility)
+        return self.solver(points2d, self.normalized_template(), basis, visibility, initial=initial)
 
     def forward(
         self, points2d: torch.Tensor, visibility: torch.Tensor | None = None

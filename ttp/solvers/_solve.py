@@ -216,9 +216,10 @@ def solvable(data: Correspondences) -> tuple[Correspondences, torch.Tensor]:
     return replaced, valid
 
 
-def solve(data: Correspondences, options: SolveOptions) -> Solved:
+def solve(data: Correspondences, options: SolveOptions, initial: wp.State | None = None) -> Solved:
     """Solve for (R, t, s, c) (c empty when rigid) and return differentiable outputs. The
-    callers pass ``data`` through :func:`solvable` first."""
+    callers pass ``data`` through :func:`solvable` first. ``initial`` (native backend only)
+    replaces the start of ``options.init``: a warm start, e.g. a previous solve's solution."""
     scale_mode, init, backend = options.scale, options.init, options.backend
     max_iters, tol, generator = options.max_iters, options.tol, options.generator
     free = free_mask(data.num_modes, scale_mode, data.points2d.device)
@@ -240,7 +241,14 @@ def solve(data: Correspondences, options: SolveOptions) -> Solved:
 
     with torch.no_grad():
         detached = Correspondences(*(x.detach() for x in data))
-        start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
+        if initial is None:
+            start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
+        elif scale_mode == "std":  # the fixed translation and scale are the data's
+            start = wp.State(
+                initial.rotation, fixed_t.detach(), fixed_log_s.detach(), initial.coefficients
+            )
+        else:
+            start = initial
         sol = wp.levenberg_marquardt(start, detached, free, max_iters=max_iters, tol=tol)
         converged = sol.converged & well_posed(detached, sol.hessian)
         if scale_mode == "joint":  # the trivial solution needs a free scale and translation

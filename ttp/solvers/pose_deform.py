@@ -6,8 +6,9 @@ import torch
 from torch import nn
 
 from ttp.geometry import WeakPerspectiveCamera
-from ttp.geometry.validation import check_choice
+from ttp.geometry.validation import check_choice, check_tensor
 
+from . import _weak_perspective as wp
 from ._inputs import Correspondences, prepare
 from ._solve import SolveOptions, ridge_coefficients, solvable, solve
 from .output import SolverOutput
@@ -108,6 +109,8 @@ class PoseDeformSolver(nn.Module):
         template: torch.Tensor,
         basis: torch.Tensor | None = None,
         visibility: torch.Tensor | None = None,
+        *,
+        initial: SolverOutput | None = None,
     ) -> SolverOutput:
         """Solve.
 
@@ -117,6 +120,12 @@ class PoseDeformSolver(nn.Module):
             template: (N, 3) or (B, N, 3) template vertices.
             basis: (K, N, 3) or (B, K, N, 3) deformation basis, or None (rigid, K = 0).
             visibility: (B, N) weights in [0, 1] (bool: 0 or 1), or None for all ones.
+            initial: a warm start for the ``"joint"`` method with the native backend: a
+                previous output for the same B and K (its rotation, translation, scale and
+                coefficients, detached) replaces the closed-form start. Near the solution,
+                for example between the evaluations of an outer optimisation whose
+                parameters change a little, the solve then takes fewer iterations. None:
+                the ``init`` start.
 
         Returns:
             The :class:`~ttp.solvers.SolverOutput`.
@@ -125,8 +134,9 @@ class PoseDeformSolver(nn.Module):
             points2d, template, basis, visibility, self.gamma, check_values=self.check_values
         )
         data, valid = solvable(data)
+        start = None if initial is None else self._warm_start(initial, data)
         if self.method == "joint" or data.num_modes == 0:
-            out = solve(data, self.options)
+            out = solve(data, self.options, start)
             c, converged, iterations = out.coefficients, out.converged, out.iterations
         else:
             c = data.points2d.new_zeros(data.points2d.shape[0], data.num_modes)
@@ -158,3 +168,28 @@ class PoseDeformSolver(nn.Module):
             converged & valid,
             iterations,
         )
+
+    def _warm_start(self, initial: SolverOutput, data: Correspondences) -> wp.State:
+        """The detached solver state of a previous output, checked against ``data``."""
+        if not isinstance(initial, SolverOutput):
+            raise TypeError(f"initial: expected a SolverOutput, got {type(initial).__name__}")
+        if self.method != "joint" and data.num_modes:
+            raise ValueError('initial: a warm start needs method="joint"')
+        if self.options.backend != "native":
+            raise ValueError('initial: a warm start needs backend="native"')
+        batch, k = data.points2d.shape[0], data.num_modes
+        sizes = {"B": batch, "K": k}
+        check_tensor(initial.rotation, "initial.rotation", ("B", 3, 3), sizes=sizes)
+        check_tensor(initial.translation, "initial.translation", ("B", 2), sizes=sizes)
+        check_tensor(initial.scale, "initial.scale", ("B",), sizes=sizes)
+        check_tensor(initial.coefficients, "initial.coefficients", ("B", "K"), sizes=sizes)
+        like = {"dtype": data.points2d.dtype, "device": data.points2d.device}
+        state = wp.State(
+            initial.rotation.detach().to(**like),
+            initial.translation.detach().to(**like),
+            initial.scale.detach().to(**like).clamp(min=torch.finfo(like["dtype"]).tiny).log(),
+            initial.coefficients.detach().to(**like),
+        )
+        if not all(bool(torch.isfinite(x).all()) for x in state):
+            raise ValueError("initial: expected finite values")
+        return state
