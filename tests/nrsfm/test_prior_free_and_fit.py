@@ -15,7 +15,13 @@ import torch
 
 from ttp.geometry import ShapeError, WeakPerspectiveCamera, so3_exp
 from ttp.metrics import nrsfm_error
-from ttp.nrsfm import DeformableShapeModel, choose_num_modes, fit, prior_free_shapes
+from ttp.nrsfm import (
+    DeformableShapeModel,
+    choose_num_modes,
+    fit,
+    fit_shape_model,
+    prior_free_shapes,
+)
 
 F64 = torch.float64
 
@@ -184,3 +190,28 @@ def test_fit_takes_a_bool_or_float32_visibility() -> None:
     reference = fit(u, 1, ones, iterations=2).shapes
     for mask in (ones.bool(), ones.float()):
         assert torch.equal(fit(u, 1, mask, iterations=2).shapes, reference)
+
+
+def test_fit_shape_model_warm_start_reaches_the_same_fit(monkeypatch) -> None:
+    """``warm_start=True`` starts each evaluation's solves from the last solution: fewer
+    Levenberg-Marquardt iterations, the same loss history to solver tolerance."""
+    u, _, _ = _sequence()
+    iterations = {}
+    for warm in (False, True):
+        counted = []
+        original = DeformableShapeModel.solve
+
+        def spy(self, *args, _original=original, _counted=counted, **kwargs):
+            out = _original(self, *args, **kwargs)
+            _counted.append(int(out.iterations.sum()))
+            return out
+
+        monkeypatch.setattr(DeformableShapeModel, "solve", spy)
+        _, history = fit_shape_model(u, num_modes=2, iterations=8, init="prior_free",
+                                     rank=9, warm_start=warm)  # fmt: skip
+        monkeypatch.setattr(DeformableShapeModel, "solve", original)
+        iterations[warm] = (sum(counted), history.loss)
+    (cold_iters, cold_loss), (warm_iters, warm_loss) = iterations[False], iterations[True]
+    assert warm_iters < 0.8 * cold_iters
+    torch.testing.assert_close(torch.tensor(warm_loss), torch.tensor(cold_loss), rtol=1e-6,
+                               atol=1e-12)  # fmt: skip

@@ -142,6 +142,7 @@ def fit_shape_model(
     gauge_fix: bool | None = None,
     generator: torch.Generator | None = None,
     progress: bool = False,
+    warm_start: bool = False,
 ) -> tuple[DeformableShapeModel, FitHistory]:
     r"""Learn a template and a K-mode basis for 2D points by gradient descent through the solve.
 
@@ -206,6 +207,11 @@ def fit_shape_model(
         generator: the random generator of the factorisation's restarts (CPU); None uses one
             seeded with 0. The fit is deterministic for given inputs and generator state.
         progress: show a tqdm progress bar.
+        warm_start: start every evaluation's solves from the previous evaluation's solution
+            (within a stage) instead of the closed-form start. On the frames of a sequence
+            it halves the iterations and reaches the same minima (:func:`fit` uses it); on
+            independent images (CUB keypoints) it changed which minimum some images reach
+            and saved no time, so it is off by default.
 
     Returns:
         The fitted :class:`DeformableShapeModel` (its solver has the scaled ``gamma``) and the
@@ -295,13 +301,14 @@ def fit_shape_model(
                 model.add_modes(_lifted_residual_modes(out, u, v, count - model.num_modes))
         params = [model.template, model.basis]
         evaluations = 0
-        # each evaluation's solve starts from the last one's solution (the parameters move
-        # little between evaluations): the same minima in about half the iterations
+        # with warm_start, each evaluation's solve starts from the last one's solution (the
+        # parameters move little between evaluations)
         last: list = [None]
 
         def loss_fn(last: list = last) -> torch.Tensor:
             out = model.solve(u, v, initial=last[0])
-            last[0] = out
+            if warm_start:
+                last[0] = out
             loss = out.cost.sum() / total
             if camera_prior:
                 prior = (out.rotation - rigid.rotation).square().sum((1, 2)).mean()

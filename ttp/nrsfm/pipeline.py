@@ -218,6 +218,7 @@ def fit(
         init="prior_free",
         generator=generator,
         progress=progress,
+        warm_start=True,
     )
     with torch.no_grad():
         masked = _masked(tracks, visibility)
