@@ -38,6 +38,12 @@ def _check_values(points2d: torch.Tensor, visibility: torch.Tensor, name: str = 
         raise ValueError(f"{name}: expected finite values where visibility > 0, got NaN or Inf")
 
 
+def _non_negative_float(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        raise ValueError(f"{name}: expected a non-negative float, got {value!r}")
+    return value
+
+
 def _positive_int(value: object, name: str, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")

@@ -14,7 +14,14 @@ import torch
 from ttp.geometry.validation import check_choice
 from ttp.solvers import PoseDeformSolver, SolverOutput
 
-from ._checks import _check_points, _check_values, _masked, _positive_int, _spread
+from ._checks import (
+    _check_points,
+    _check_values,
+    _masked,
+    _non_negative_float,
+    _positive_int,
+    _spread,
+)
 from .factorization import RigidFactorization, rigid_factorization
 from .model import DeformableShapeModel
 from .prior_free import prior_free_shapes
@@ -247,8 +254,7 @@ def fit_shape_model(
     frames, n = visibility.shape
     num_modes = _positive_int(num_modes, "num_modes", minimum=0)
     iterations = _positive_int(iterations, "iterations")
-    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma >= 0:
-        raise ValueError(f"gamma: expected a non-negative float, got {gamma!r}")
+    gamma = _non_negative_float(gamma, "gamma")
     if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not lr > 0:
         raise ValueError(f"lr: expected a positive float, got {lr!r}")
     check_choice(init, "init", INITS)

@@ -24,7 +24,7 @@ import torch
 
 from ttp.geometry.validation import ShapeError, check_tensor
 
-from ._checks import _check_points, _check_values, _masked, _positive_int
+from ._checks import _check_points, _check_values, _masked, _non_negative_float, _positive_int
 from .factorization import rigid_factorization
 from .fitting import FitHistory, fit_shape_model
 from .prior_free import prior_free_shapes
@@ -188,8 +188,7 @@ def fit(
             raise ValueError(
                 f"k: expected at most min(F, 3P) = {min(frames, 3 * points)} modes, got {k}"
             )
-    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma >= 0:
-        raise ValueError(f"gamma: expected a non-negative float, got {gamma!r}")
+    gamma = _non_negative_float(gamma, "gamma")
     iterations = _positive_int(iterations, "iterations")
     if rank is not None:
         _positive_int(rank, "rank", minimum=3)

@@ -125,7 +125,7 @@ class PoseDeformSolver(nn.Module):
                 coefficients, detached) replaces the closed-form start. Near the solution,
                 for example between the evaluations of an outer optimisation whose
                 parameters change a little, the solve then takes fewer iterations. None:
-                the ``init`` start.
+                the ``init`` start. Its values are checked finite with ``check_values``.
 
         Returns:
             The :class:`~ttp.solvers.SolverOutput`.
@@ -190,6 +190,8 @@ class PoseDeformSolver(nn.Module):
             initial.scale.detach().to(**like).clamp(min=torch.finfo(like["dtype"]).tiny).log(),
             initial.coefficients.detach().to(**like),
         )
-        if not all(bool(torch.isfinite(x).all()) for x in state):
+        if self.check_values and not bool(  # one host sync, and none with check_values off
+            torch.isfinite(torch.cat([x.reshape(-1) for x in state])).all()
+        ):
             raise ValueError("initial: expected finite values")
         return state
