@@ -13,6 +13,8 @@ in numpy (for scipy) and in plain torch (for autograd).
 - :func:`scipy_multistart`: ``scipy.optimize.least_squares`` on the same objective, rotation by
   axis-angle and scale by its log, from many random starts; the best cost found.
 - :func:`ridge_lstsq`: the ridge coefficients from numpy's ``lstsq`` on the stacked system.
+- :func:`local_half_gradient`: the gradient of l/2 in the solver's local coordinates, by
+  autograd (differentiable in the data, for the implicit backward's vector-Jacobian product).
 - :func:`unrolled_newton`: a plain differentiable Newton iteration in torch (autograd Hessian,
   ``matrix_exp`` retraction), whose gradient the implicit backward must match.
 """
@@ -181,6 +183,38 @@ def objective_torch(
     r = u - projected - translation[:, None]
     v = torch.ones_like(u[..., 0]) if visibility is None else visibility
     return (v * (r * r).sum(-1)).sum(-1) + gamma * (coefficients * coefficients).sum(-1)
+
+
+def local_half_gradient(
+    rotation: torch.Tensor,
+    translation: torch.Tensor,
+    scale: torch.Tensor,
+    coefficients: torch.Tensor,
+    u: torch.Tensor,
+    template: torch.Tensor,
+    basis: torch.Tensor | None,
+    visibility: torch.Tensor | None,
+    gamma: float | torch.Tensor,
+) -> torch.Tensor:
+    """(B, 6 + K) the gradient of l/2 in the local coordinates (omega, dt, d log s, dc) at 0,
+    by autograd through :func:`objective_torch` (rotation ``(I + hat(omega)) R``, exact to
+    first order), itself differentiable in every input (``create_graph``)."""
+    batch, k = coefficients.shape
+    delta = u.new_zeros(batch, 6 + k, requires_grad=True)
+    rotated = (torch.eye(3, dtype=u.dtype) + _hat(delta[:, :3])) @ rotation
+    value = objective_torch(
+        rotated,
+        translation + delta[:, 3:5],
+        scale * delta[:, 5].exp(),
+        coefficients + delta[:, 6:],
+        u,
+        template,
+        basis,
+        visibility,
+        gamma,
+    )
+    (g,) = torch.autograd.grad(0.5 * value.sum(), delta, create_graph=True)
+    return g
 
 
 def fixed_similarity_torch(

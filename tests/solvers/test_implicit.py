@@ -11,13 +11,13 @@ from __future__ import annotations
 import pytest
 import torch
 from solver_builders import small_deform_problem
-from solver_references import _hat, objective_torch, unrolled_newton
+from solver_references import _hat, local_half_gradient, objective_torch, unrolled_newton
 from torch.autograd import gradgradcheck
 
 from ttp.geometry import so3_exp
 from ttp.solvers import PoseDeformSolver, PoseSolver
 from ttp.solvers._inputs import prepare
-from ttp.solvers._weak_perspective import State, exact_hessian, half_gradient, linearise
+from ttp.solvers._weak_perspective import State, linearise
 from ttp.solvers.implicit import _pseudo_solve, rotation_gradient_to_local
 
 F64 = torch.float64
@@ -119,8 +119,8 @@ def test_exact_hessian_equals_autograd_hessian_at_the_solution():
     R, t, s, c = (x.detach() for x in (out.rotation, out.translation, out.scale, out.coefficients))
     data = prepare(*p.inputs(), gamma, check_values=True)
     state = State(R, t, s.log(), c)
-    H = exact_hessian(state, data, linearise(state, data))
-    g = half_gradient(state, data)
+    H = linearise(state, data).exact_hessian
+    g = local_half_gradient(R, t, s, c, *p.inputs()[:3], p.visibility, gamma)
     assert g.abs().max() < 1e-12  # stationary
 
     def half_cost(delta):

@@ -66,12 +66,11 @@ def fixed_similarity(data: Correspondences) -> tuple[torch.Tensor, torch.Tensor]
     return mean, 0.5 * torch.log(var.clamp(min=torch.finfo(v.dtype).tiny))
 
 
-def free_mask(num_modes: int, scale_mode: str, device: torch.device) -> torch.Tensor:
-    """(6 + K,) the solved local coordinates: rotation always, translation and scale unless
-    held at the paper's fixed values, and every coefficient."""
-    free = torch.ones(6 + num_modes, dtype=torch.bool, device=device)
-    free[3:6] = scale_mode == "joint"
-    return free
+def free_mask(num_modes: int, scale_mode: str) -> tuple[bool, ...]:
+    """(6 + K) bools, the solved local coordinates: rotation always, translation and scale
+    unless held at the paper's fixed values, and every coefficient."""
+    similarity = scale_mode == "joint"
+    return (True,) * 3 + (similarity,) * 3 + (True,) * num_modes
 
 
 def point_spread(data: Correspondences) -> tuple[torch.Tensor, torch.Tensor]:
@@ -152,21 +151,25 @@ def initial_state(
     init: str,
     scale_mode: str,
     generator: torch.Generator | None,
-    rounds: int = 1,
+    mom: wp.Moments | None = None,
+    fixed: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> wp.State:
-    """The start of the LM solve (no autograd graph). ``closed_form`` alternates the affine
-    camera fit with the ridge solve ``rounds`` times (once when rigid)."""
+    """The start of the LM solve (no autograd graph). ``closed_form``: the affine camera fit
+    of the template, then the ridge solve for c with that camera fixed. ``mom`` and ``fixed``
+    (:func:`~ttp.solvers._weak_perspective.moments` and :func:`fixed_similarity` of ``data``)
+    are computed when None."""
     batch, k = data.points2d.shape[0], data.num_modes
     dtype, device = data.points2d.dtype, data.points2d.device
     c = data.points2d.new_zeros(batch, k)
-    mean, log_std = fixed_similarity(data)
+    mean, log_std = fixed_similarity(data) if fixed is None else fixed
+    if init == "closed_form" and k and mom is None:
+        mom = wp.moments(data)
     if init == "closed_form":
-        for _ in range(rounds if k else 1):
-            points = wp.shape_points(wp.State(None, None, None, c), data)
-            R, t, s = wp.closed_form_pose(data.points2d, points, data.visibility)
-            if k:
-                c = ridge_coefficients(data, R, t, s)
+        points = wp.shape_points(wp.State(None, None, None, c), data)
+        R, t, s = wp.closed_form_pose(data.points2d, points, data.visibility)
         log_s = s.log()
+        if k:
+            c = wp.camera_fixed_ridge(wp.State(R, t, log_s, c), data, mom)
     else:
         if init == "random":
             R = random_rotation(batch, generator=generator, dtype=dtype).to(device)
@@ -222,7 +225,7 @@ def solve(data: Correspondences, options: SolveOptions, initial: wp.State | None
     replaces the start of ``options.init``: a warm start, e.g. a previous solve's solution."""
     scale_mode, init, backend = options.scale, options.init, options.backend
     max_iters, tol, generator = options.max_iters, options.tol, options.generator
-    free = free_mask(data.num_modes, scale_mode, data.points2d.device)
+    free = free_mask(data.num_modes, scale_mode)
     tol = wp.default_tolerance(data.points2d.dtype) if tol is None else tol
     fixed_t, fixed_log_s = fixed_similarity(data)
     if backend == "theseus":
@@ -241,21 +244,29 @@ def solve(data: Correspondences, options: SolveOptions, initial: wp.State | None
 
     with torch.no_grad():
         detached = Correspondences(*(x.detach() for x in data))
+        mom = wp.moments(detached)
         if initial is None:
-            start = initial_state(detached, init=init, scale_mode=scale_mode, generator=generator)
+            start = initial_state(
+                detached,
+                init=init,
+                scale_mode=scale_mode,
+                generator=generator,
+                mom=mom,
+                fixed=(fixed_t.detach(), fixed_log_s.detach()),
+            )
         elif scale_mode == "std":  # the fixed translation and scale are the data's
             start = wp.State(
                 initial.rotation, fixed_t.detach(), fixed_log_s.detach(), initial.coefficients
             )
         else:
             start = initial
-        sol = wp.levenberg_marquardt(start, detached, free, max_iters=max_iters, tol=tol)
+        sol = wp.levenberg_marquardt(start, detached, free, max_iters=max_iters, tol=tol, mom=mom)
         converged = sol.converged & well_posed(detached, sol.hessian)
         if scale_mode == "joint":  # the trivial solution needs a free scale and translation
             converged = converged & explains_data(detached, sol.cost)
 
     R, t, log_s, c = ImplicitSolution.apply(
-        tuple(bool(f) for f in free),
+        free,
         data.points2d,
         data.visibility,
         data.template,

@@ -9,8 +9,8 @@ For one sample, with :math:`X_i = T_i + B_i c`, :math:`Y_i = R X_i` and
 Local coordinates at a state are :math:`\delta = (\omega, \delta t, \delta\sigma, \delta c)`
 (D = 6 + K), retracted as :math:`R \leftarrow \exp(\hat\omega) R`, :math:`t \leftarrow t +
 \delta t`, :math:`s \leftarrow s\, e^{\delta\sigma}`, :math:`c \leftarrow c + \delta c`; the scale
-stays positive. Every function here works on the whole batch at once; a boolean ``free`` of
-length D selects the solved coordinates (the rest are held fixed).
+stays positive. Every function here works on the whole batch at once; a tuple of D bools ``free``
+selects the solved coordinates (the rest are held fixed).
 """
 
 from __future__ import annotations
@@ -56,16 +56,35 @@ def project(state: State, points: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return rotated, scale[:, None, None] * rotated[..., :2] + state.translation[:, None, :]
 
 
-class Linearisation(NamedTuple):
-    """The objective at a state and its Gauss-Newton model (halved: l/2's derivatives)."""
+def camera_fixed_ridge(state: State, data: Correspondences, mom: Moments) -> torch.Tensor:
+    r"""(B, K) the ridge solution for c with the camera of ``state`` fixed (no graph), from the
+    moments:
 
-    cost: torch.Tensor  # (B,)
-    hessian: torch.Tensor  # (B, D, D) Gauss-Newton, J^T V J + gamma on the c block
-    gradient: torch.Tensor  # (B, D) minus the half-gradient: J^T V r - gamma c
-    rotated: torch.Tensor  # (B, N, 3) R X
-    residual: torch.Tensor  # (B, N, 2)
-    jacobian: torch.Tensor  # (B, D, N, 2) of the projections, parameters first
-    rotated_basis: torch.Tensor  # (B, K, N, 3) R B
+    .. math::
+        c = \Big(s^2 \sum_i v_i B_i^	op Q B_i + \gamma I\Big)^{-1} s \sum_i v_i
+        (P R B_i)^	op (u_i - t - s P R T_i), \qquad Q = R^	op P^	op P R,
+
+    factorised with a relative jitter of ``eps`` times the mean diagonal (defined when
+    ``gamma = 0`` and a mode is invisible)."""
+    R, t, log_s, _ = state
+    batch, k = data.points2d.shape[0], data.num_modes
+    s = log_s.exp()
+    rows = s[:, None, None] * R[:, :2]  # (B, 2, 3): s P R
+    gram = mom.gram[:, :-1, :-1].reshape(batch, 3, k + 1, 3, k + 1)[:, :, 1:, :, 1:]
+    normal = torch.einsum("bex,bey,bxkyl->bkl", rows, rows, gram)
+    lifted = mom.lifted[..., : 3 * (k + 1)].unflatten(-1, (3, k + 1))
+    template = lifted[..., 0]  # (N, 3) or (B, N, 3)
+    r = data.points2d - t[:, None] - template @ rows.mT
+    vr = data.visibility[..., None] * r  # (B, N, 2)
+    equation = "nak,bne->beak" if lifted.ndim == 3 else "bnak,bne->beak"
+    moment = torch.einsum(equation, lifted[..., 1:], vr)  # (B, 2, 3, K)
+    rhs = torch.einsum("bea,beak->bk", rows, moment)
+    tiny = torch.finfo(normal.dtype)
+    jitter = tiny.eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1) + tiny.tiny
+    eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
+    system = normal + (data.ridge_weight + jitter[:, None])[..., None] * eye
+    L = torch.linalg.cholesky(system)
+    return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
 
 
 def jacobian(state: State, rotated: torch.Tensor, rotated_basis: torch.Tensor) -> torch.Tensor:
@@ -89,85 +108,229 @@ def jacobian(state: State, rotated: torch.Tensor, rotated_basis: torch.Tensor) -
     return J
 
 
-def linearise(state: State, data: Correspondences) -> Linearisation:
-    points = shape_points(state, data)
-    rotated, projected = project(state, points)
-    r = data.points2d - projected
-    W = data.rotate_basis(state.rotation)
-    J = jacobian(state, rotated, W)
-    batch, d, n = J.shape[:3]
-    flat = J.reshape(batch, d, 2 * n)
-    weighted = (J * data.visibility[:, None, :, None]).reshape(batch, d, 2 * n)
-    hessian = weighted @ flat.transpose(-1, -2)
-    gradient = (weighted @ r.reshape(batch, 2 * n, 1)).squeeze(-1)
-    value = data.objective(projected, state.coefficients)
+class Moments(NamedTuple):
+    """The data's second moments, fixed during a solve, from which every Gauss-Newton model is
+    assembled without touching the N points (see :func:`moments`)."""
+
+    lifted: torch.Tensor  # (N, M) or (B, N, M): per point [T_i, B_i1, .., B_iK as (3, K+1); 1]
+    gram: torch.Tensor  # (B, M, M): sum_i v_i lifted_i lifted_i^T
+
+
+def lift(data: Correspondences) -> torch.Tensor:
+    r"""(N, M) or, with a per-sample template or basis, (B, N, M): the lifted points
+    :math:`eta_i = (\mathrm{vec}[T_i\ B_{i1} \dots B_{iK}], 1)`, M = 3(K + 1) + 1, entry
+    ``3 a + k`` holding coordinate a of mode k (mode 0 the template)."""
+    template, basis = data.template, data.basis
+    if template.ndim != basis.ndim - 1:  # one is per sample: both are, for the concatenation
+        batch = data.points2d.shape[0]
+        template = template.expand(batch, *template.shape[-2:])
+        basis = basis.expand(batch, *basis.shape[-3:])
+    modes = torch.cat((template.unsqueeze(-1), basis.movedim(-3, -1)), -1)  # (.., N, 3, K+1)
+    flat = modes.flatten(-2)
+    return torch.cat((flat, flat.new_ones(*flat.shape[:-1], 1)), -1)
+
+
+def moments(data: Correspondences) -> Moments:
+    r"""The lifted points (:func:`lift`) and their visibility-weighted Gram matrix. Every
+    column of the projections' Jacobian at any state is linear in :math:`eta_i`
+    (:func:`lifted_jacobian`), so the Gauss-Newton matrix :math:`J^	op V J` is a product of
+    small matrices with the Gram matrix: its cost does not grow with N."""
+    lifted = lift(data)
+    weighted = data.visibility[..., None] * lifted  # (B, N, M)
+    return Moments(lifted, weighted.mT @ lifted)
+
+
+def apply_lifted(lifted: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
+    """(B, N, 2) ``A_b @ lifted_i`` for (B, 2, M) matrices ``A``: the projections, or any
+    derivative of them, of every point (one matrix product for a shared ``lifted``)."""
+    if lifted.ndim == 3:
+        return lifted @ A.mT
+    batch = A.shape[0]
+    n, m = lifted.shape
+    return (lifted @ A.reshape(2 * batch, m).mT).reshape(n, batch, 2).transpose(0, 1)
+
+
+# [e_j]_x for j = 0, 1, 2: the derivative of exp(w^) R at w = 0 along e_j, times R
+_CROSS = torch.tensor(
+    [
+        [[0, 0, 0], [0, 0, -1], [0, 1, 0]],
+        [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+        [[0, -1, 0], [1, 0, 0], [0, 0, 0]],
+    ],
+    dtype=torch.float64,
+)
+
+
+def lifted_jacobian(state: State) -> torch.Tensor:
+    r"""(B, D, 2, M) the Jacobian of the projections in the lifted points: the derivative of
+    :math:`\hat u_i` along local coordinate p, image row e, is ``F[:, p, e] @ lifted_i``.
+
+    Rotation: :math:`s P [e_j]_\times R X_i`; translation: the constant column; log-scale:
+    :math:`s P R X_i`; coefficient k: :math:`s P R B_{ik}`, where :math:`X_i = [T_i\ B_i]
+    (1, c)` and P keeps the image rows."""
+    R, c = state.rotation, state.coefficients
+    batch, k = c.shape
+    s = state.log_scale.exp()[:, None, None, None]
+    rows = R[:, :2]  # (B, 2, 3)
+    cross = _CROSS.to(R)[:, :2] @ R[:, None]  # (B, 3, 2, 3)
+    pose = s * torch.cat((cross, rows[:, None]), 1)  # (B, 4, 2, 3): rotation, log-scale
+    c1 = torch.cat((c.new_ones(batch, 1), c), -1)  # (B, K+1)
+    pose = pose[..., None] * c1[:, None, None, None, :]  # (B, 4, 2, 3, K+1)
+    modes = torch.eye(k + 1, dtype=c.dtype, device=c.device)[1:]  # (K, K+1)
+    coefs = (s * rows[:, None])[..., None] * modes[None, :, None, None, :]  # (B, K, 2, 3, K+1)
+    translation = c.new_zeros(batch, 2, 2, 3, k + 1)
+    F = torch.cat((pose[:, :3], translation, pose[:, 3:], coefs), 1).flatten(-2)
+    constant = c.new_zeros(6 + k, 2, 1)
+    constant[3, 0] = constant[4, 1] = 1.0
+    return torch.cat((F, constant.expand(batch, -1, -1, -1)), -1)
+
+
+class Linearisation(NamedTuple):
+    """The objective at a state and its models (halved: l/2's derivatives)."""
+
+    cost: torch.Tensor  # (B,)
+    hessian: torch.Tensor  # (B, D, D) Gauss-Newton, J^T V J + gamma on the c block
+    gradient: torch.Tensor  # (B, D) minus the half-gradient: J^T V r - gamma c
+    exact_hessian: torch.Tensor  # (B, D, D) plus the residuals' second-order terms
+
+
+def linearise(state: State, data: Correspondences, mom: Moments | None = None) -> Linearisation:
+    """The cost, Gauss-Newton model, gradient and exact Hessian at ``state``. Only the
+    projections (one product of the lifted points with a (2, M) matrix per sample) and the
+    residuals' moment ``sum_i v_i r_i lifted_i^T`` touch the N points; the models come from
+    ``mom`` (:func:`moments` of ``data``, computed here when None)."""
+    mom = moments(data) if mom is None else mom
+    F = lifted_jacobian(state)
+    batch, d = F.shape[:2]
+    # the projections are the log-scale column plus t: u_hat_i = A lifted_i
+    A = torch.cat((F[:, 5, :, :-1], state.translation[..., None]), -1)  # (B, 2, M)
+    projected = apply_lifted(mom.lifted, A)
+    vr = data.visibility[..., None] * (data.points2d - projected)
+    moment = vr.mT @ mom.lifted  # (B, 2, M)
+    m = F.shape[-1]
+    flat = F.reshape(batch, d, 2 * m)  # the two image rows side by side
+    hessian = (F.reshape(batch, 2 * d, m) @ mom.gram).reshape(batch, d, 2 * m) @ flat.mT
+    data_gradient = (flat @ moment.reshape(batch, 2 * m, 1)).squeeze(-1)
+    gradient = data_gradient
     if data.num_modes:
         gamma = data.ridge_weight
-        diag = hessian.diagonal(dim1=-2, dim2=-1)
-        diag[:, 6:] += gamma
+        hessian.diagonal(dim1=-2, dim2=-1)[:, 6:] += gamma
         ridge = gamma * state.coefficients
-        gradient = gradient - torch.cat((torch.zeros_like(gradient[:, :6]), ridge), -1)
-    return Linearisation(value, hessian, gradient, rotated, r, J, W)
+        gradient = data_gradient - torch.cat((torch.zeros_like(gradient[:, :6]), ridge), -1)
+    exact = hessian - _second_order(state, moment, data_gradient)
+    return Linearisation(data.objective(projected, state.coefficients), hessian, gradient, exact)
 
 
-def exact_hessian(state: State, data: Correspondences, lin: Linearisation) -> torch.Tensor:
-    """(B, D, D) the true Hessian of l/2 in the local coordinates (Gauss-Newton plus the
-    second-order terms of the residuals), used by the implicit backward."""
+def _second_order(state: State, moment: torch.Tensor, data_gradient: torch.Tensor) -> torch.Tensor:
+    r"""(B, D, D) the residuals' second-order terms that the exact Hessian of l/2 subtracts from
+    the Gauss-Newton one, from ``moment`` = sum_i v_i r_i lifted_i^T and ``data_gradient`` =
+    J^T V r. With rho_i = v_i s (r_i, 0): the rotation block ``sym(sum Y rho^T) - (sum
+    Y.rho) I``, the rotation-coefficient block ``sum_i (R B_ik) x rho_i``, and the scale's row
+    and column ``J^T V r`` (the projections are linear in s up to the factor e^sigma)."""
+    R, c = state.rotation, state.coefficients
+    batch, k = c.shape
     s = state.log_scale.exp()
-    v = data.visibility
-    rho = torch.cat((lin.residual, torch.zeros_like(lin.residual[..., :1])), -1)
-    rho = (v * s[:, None])[..., None] * rho  # (B, N, 3)
-    Y = lin.rotated
-    data_grad = lin.gradient  # J^T V r, the data part: add back the ridge term
-    if data.num_modes:
-        gamma = data.ridge_weight
-        ridge = torch.cat((torch.zeros_like(data_grad[:, :6]), gamma * state.coefficients), -1)
-        data_grad = data_grad + ridge
-    H = lin.hessian.clone()
-    outer = torch.einsum("bni,bnj->bij", Y, rho)
-    dot = (rho * Y).sum((-1, -2))
-    eye = torch.eye(3, dtype=Y.dtype, device=Y.device)
-    H[:, :3, :3] -= 0.5 * (outer + outer.transpose(-1, -2)) - dot[:, None, None] * eye
-    H[:, :3, 5] -= data_grad[:, :3]
-    H[:, 5, :3] -= data_grad[:, :3]
-    H[:, 5, 5] -= data_grad[:, 5]
-    if data.num_modes:
-        H[:, 5, 6:] -= data_grad[:, 6:]
-        H[:, 6:, 5] -= data_grad[:, 6:]
-        # sum_i (R B_ik) x rho_i, from M_kab = sum_i W_ika rho_ib.
-        M = torch.einsum("bkna,bnc->bkac", lin.rotated_basis, rho)
+    per_mode = moment[..., :-1].reshape(batch, 2, 3, k + 1)
+    # sum_i (R E_ik) rho_i^T for the template (k = 0) and each mode, rho's two image columns
+    rotated = s[:, None, None, None] * torch.einsum("bxa,beak->bkxe", R, per_mode)  # (B,K+1,3,2)
+    c1 = torch.cat((c.new_ones(batch, 1), c), -1)
+    outer = torch.einsum("bk,bkxe->bxe", c1, rotated)  # (B, 3, 2): sum_i Y_i rho_i^T
+    outer = torch.cat((outer, outer.new_zeros(batch, 3, 1)), -1)
+    dot = outer[:, 0, 0] + outer[:, 1, 1]
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    S = R.new_zeros(batch, 6 + k, 6 + k)
+    S[:, :3, :3] = 0.5 * (outer + outer.transpose(-1, -2)) - dot[:, None, None] * eye
+    S[:, :3, 5] = S[:, 5, :3] = data_gradient[:, :3]
+    S[:, 5, 5] = data_gradient[:, 5]
+    if k:
+        S[:, 5, 6:] = S[:, 6:, 5] = data_gradient[:, 6:]
+        M = rotated[:, 1:]  # (B, K, 3, 2)
         cross = torch.stack(
-            (
-                M[..., 1, 2] - M[..., 2, 1],
-                M[..., 2, 0] - M[..., 0, 2],
-                M[..., 0, 1] - M[..., 1, 0],
-            ),
-            dim=-1,
-        )  # (B, K, 3)
-        H[:, :3, 6:] -= cross.transpose(-1, -2)
-        H[:, 6:, :3] -= cross
-    return H
+            (-M[..., 2, 1], M[..., 2, 0], M[..., 0, 1] - M[..., 1, 0]), dim=-1
+        )  # (B, K, 3): sum_i (R B_ik) x rho_i, rho_i's third entry being 0
+        S[:, :3, 6:] = cross.transpose(-1, -2)
+        S[:, 6:, :3] = cross
+    return S
 
 
-def half_gradient(state: State, data: Correspondences) -> torch.Tensor:
-    """(B, D) the gradient of l/2 in the local coordinates, differentiable in ``data`` and in
-    the state's tensors (the implicit backward differentiates it with respect to the data)."""
-    rotated, projected = project(state, shape_points(state, data))
+class DataGradients(NamedTuple):
+    """The vector-Jacobian products of :func:`gradient_vjp`, one per input of the objective."""
+
+    points2d: torch.Tensor  # (B, N, 2)
+    visibility: torch.Tensor  # (B, N)
+    template: torch.Tensor  # like data.template
+    basis: torch.Tensor  # like data.basis
+    gamma: torch.Tensor  # like data.gamma
+    translation: torch.Tensor  # (B, 2), for a held-fixed translation
+    log_scale: torch.Tensor  # (B,), for a held-fixed scale
+
+
+def gradient_vjp(state: State, data: Correspondences, direction: torch.Tensor) -> DataGradients:
+    r"""The derivatives of :math:`f = -\lambda^	op g` with respect to the data, where
+    :math:`g` is the gradient of l/2 in the local coordinates at ``state`` and
+    :math:`\lambda` = ``direction`` (B, D), in closed form (no autograd graph).
+
+    In the lifted points (:func:`lift`) the projections are :math:`\hat u_i = A eta_i` and
+    their derivative along :math:`\lambda` is :math:`J_i\lambda = \Lambda eta_i`,
+    :math:`\Lambda = \sum_p \lambda_p F_p` (:func:`lifted_jacobian`), so :math:`f = \sum_i
+    v_i (\Lambdaeta_i)\cdot r_i - \gamma\,\lambda_c\cdot c` with :math:`r_i = u_i - A
+    eta_i`. Its derivatives: :math:`v_i \Lambdaeta_i` in :math:`u_i`,
+    :math:`(\Lambdaeta_i)\cdot r_i` in :math:`v_i`, and :math:`v_i (\Lambda^	op r_i -
+    A^	op \Lambdaeta_i)` in :math:`eta_i`, whose entries are the template's and the
+    basis' (A and :math:`\Lambda` depend on the state only).
+    """
+    batch, k = state.coefficients.shape
+    F = lifted_jacobian(state)
+    A = torch.cat((F[:, 5, :, :-1], state.translation[..., None]), -1)  # (B, 2, M)
+    m = F.shape[-1]
+    along = (direction[:, None] @ F.reshape(batch, 6 + k, 2 * m)).reshape(batch, 2, m)
+    lifted = lift(data)
+    projected, moved = apply_lifted(lifted, A), apply_lifted(lifted, along)
     r = data.points2d - projected
-    J = jacobian(state, rotated, data.rotate_basis(state.rotation))
-    batch, d, n = J.shape[:3]
-    weighted = (J * data.visibility[:, None, :, None]).reshape(batch, d, 2 * n)
-    g = -(weighted @ r.reshape(batch, 2 * n, 1)).squeeze(-1)
-    if data.num_modes:
-        gamma = data.ridge_weight
-        g = g + torch.cat((torch.zeros_like(g[:, :6]), gamma * state.coefficients), -1)
-    return g
+    v = data.visibility[..., None]
+    vr, v_moved = v * r, v * moved
+    if lifted.ndim == 2:  # shared template and basis: their gradient sums over the batch
+        n = lifted.shape[0]
+        pairs = torch.cat((vr, -v_moved), -1).transpose(0, 1).reshape(n, 4 * batch)
+        grad_lifted = pairs @ torch.cat((along, A), 1).reshape(4 * batch, m)
+    else:
+        grad_lifted = vr @ along - v_moved @ A  # (B, N, M)
+    grad_modes = grad_lifted[..., :-1].unflatten(-1, (3, k + 1))  # (.., N, 3, K+1)
+    grad_template = grad_modes[..., 0]
+    grad_basis = grad_modes[..., 1:].movedim(-1, -3)  # (.., K, N, 3)
+    if data.template.ndim == 2 and grad_template.ndim == 3:
+        grad_template = grad_template.sum(0)
+    if data.basis.ndim == 3 and grad_basis.ndim == 4:
+        grad_basis = grad_basis.sum(0)
+    grad_gamma = -(direction[:, 6:] * state.coefficients).sum(-1)
+    if data.gamma.ndim == 0:
+        grad_gamma = grad_gamma.sum()
+    # the scale multiplies every column but the translation's: d/dsigma of (moved - lambda_t) . r
+    # and of the projections (projected - t)
+    along_t, t = direction[:, None, 3:5], state.translation[:, None]
+    grad_log_scale = ((moved - along_t) * vr).sum((1, 2)) - (v_moved * (projected - t)).sum((1, 2))
+    return DataGradients(
+        v_moved,
+        (moved * r).sum(-1),
+        grad_template,
+        grad_basis,
+        grad_gamma,
+        -v_moved.sum(1),
+        grad_log_scale,
+    )
 
 
-def retract(state: State, delta: torch.Tensor, free: torch.Tensor) -> State:
-    """Move ``state`` by the local step ``delta`` (B, D_free) in the free coordinates."""
-    full = delta.new_zeros(delta.shape[0], free.shape[0])
-    full[:, free] = delta
+def free_indices(free: tuple[bool, ...], device: torch.device) -> torch.Tensor | None:
+    """The solved coordinates' indices, or None when every coordinate is solved."""
+    return None if all(free) else torch.tensor([i for i, f in enumerate(free) if f], device=device)
+
+
+def retract(state: State, delta: torch.Tensor, free: tuple[bool, ...]) -> State:
+    """Move ``state`` by the local step ``delta`` (B, D_free) in the ``free`` coordinates."""
+    full = delta
+    index = free_indices(free, delta.device)
+    if index is not None:
+        full = delta.new_zeros(delta.shape[0], len(free)).index_copy(1, index, delta)
     rotation = so3_exp(full[:, :3]) @ state.rotation
     return State(
         rotation,
@@ -177,13 +340,14 @@ def retract(state: State, delta: torch.Tensor, free: torch.Tensor) -> State:
     )
 
 
-def restrict(matrix: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+def restrict(matrix: torch.Tensor, free: tuple[bool, ...]) -> torch.Tensor:
     """The free rows (and columns, for (B, D, D)) of a (B, D) or (B, D, D) tensor."""
-    if free.all():
+    index = free_indices(free, matrix.device)
+    if index is None:
         return matrix
     if matrix.ndim == 2:
-        return matrix[:, free]
-    return matrix[:, free][:, :, free]
+        return matrix.index_select(1, index)
+    return matrix.index_select(1, index).index_select(2, index)
 
 
 class Solution(NamedTuple):
@@ -205,10 +369,11 @@ def default_tolerance(dtype: torch.dtype) -> float:
 def levenberg_marquardt(
     state: State,
     data: Correspondences,
-    free: torch.Tensor,
+    free: tuple[bool, ...],
     *,
     max_iters: int,
     tol: float,
+    mom: Moments | None = None,
 ) -> Solution:
     """Minimise l per sample by damped Newton / Levenberg-Marquardt from ``state`` (no graph).
 
@@ -229,40 +394,39 @@ def levenberg_marquardt(
     # The cost of an exact fit is not zero but rounding: residuals carry an absolute error of a
     # few eps times the points' size.
     exact_fit = (eps * 100) ** 2 * (spread + 1e-30)
-    lin = linearise(state, data)
+    mom = moments(data) if mom is None else mom
+    lin = linearise(state, data, mom)
     mu = torch.full((batch,), 1e-4, dtype=dtype, device=device)
     done = torch.zeros(batch, dtype=torch.bool, device=device)
     iterations = torch.zeros(batch, dtype=torch.int64, device=device)
     for _ in range(max_iters):
         gauss_newton = restrict(lin.hessian, free)
-        newton = restrict(exact_hessian(state, data, lin), free)
+        newton = restrict(lin.exact_hessian, free)
         b = restrict(lin.gradient, free)
         diag = gauss_newton.diagonal(dim1=-2, dim2=-1)
         floor = eps * diag.amax(-1, keepdim=True) + torch.finfo(dtype).tiny ** 0.5
-        eye_floor = torch.diag_embed(floor.expand_as(diag))
-        # Stopping test on the undamped model (the Newton decrement b^T H^-1 b, with the
-        # Gauss-Newton matrix where the Hessian is not positive definite): independent of mu.
-        L_newton, info_newton = torch.linalg.cholesky_ex(newton)
-        L_gn, info_gn = torch.linalg.cholesky_ex(gauss_newton + eye_floor)
-        use_newton = info_newton == 0
-        L_plain = torch.where(use_newton[:, None, None], L_newton, L_gn)
-        plain = torch.cholesky_solve(b.unsqueeze(-1), L_plain).squeeze(-1)
+        damping = mu[:, None] * (diag + floor)
+        # One factorisation of four systems: the undamped model for the stopping test (the
+        # Newton decrement b^T H^-1 b, independent of mu), with the Gauss-Newton matrix where
+        # the Hessian is not positive definite, then the damped step, damped Newton where the
+        # damped Hessian is positive definite, else damped Gauss-Newton.
+        systems = torch.stack((newton, gauss_newton, newton, gauss_newton)) + torch.diag_embed(
+            torch.stack((torch.zeros_like(diag), floor.expand_as(diag), damping, damping))
+        )
+        L, info = torch.linalg.cholesky_ex(systems)
+        factored = info == 0  # (4, B)
+        x = torch.cholesky_solve(b.unsqueeze(-1).expand(4, *b.shape, 1), L).squeeze(-1)
+        plain = torch.where(factored[0, :, None], x[0], x[1])
         decrement = (plain * b).sum(-1)
-        small = (decrement <= tol * lin.cost + exact_fit) & ((info_newton == 0) | (info_gn == 0))
-        # The step: damped Newton where the damped Hessian is positive definite, else damped
-        # Gauss-Newton; undamped once converged, since damping would leave a fraction of the
-        # remaining error that the implicit gradient must not see.
-        damping = torch.diag_embed(mu[:, None] * (diag + floor))
-        L_dn, info_dn = torch.linalg.cholesky_ex(newton + damping)
-        L_dg, info_dg = torch.linalg.cholesky_ex(gauss_newton + damping)
-        damped_newton = (info_dn == 0)[:, None, None]
-        L = torch.where(damped_newton, L_dn, L_dg)
-        info = torch.where(damped_newton[:, 0, 0], info_dn, info_dg)
-        delta = torch.cholesky_solve(b.unsqueeze(-1), L).squeeze(-1)
+        small = (decrement <= tol * lin.cost + exact_fit) & (factored[0] | factored[1])
+        # undamped once converged, since damping would leave a fraction of the remaining
+        # error that the implicit gradient must not see
+        delta = torch.where(factored[2, :, None], x[2], x[3])
         delta = torch.where(small[:, None], plain, delta)
         trial = retract(state, delta, free)
-        trial_lin = linearise(trial, data)
-        ok = (info == 0) & torch.isfinite(trial_lin.cost) & torch.isfinite(delta).all(-1)
+        trial_lin = linearise(trial, data, mom)
+        ok = (factored[2] | factored[3]) & torch.isfinite(trial_lin.cost)
+        ok = ok & torch.isfinite(delta).all(-1)
         # Rounding of the cost: each residual carries an absolute error of a few eps times the
         # points' size, so the cost is uncertain by about eps * sqrt(cost * spread).
         rounding = 64 * eps * lin.cost + 16 * eps * (lin.cost * spread).sqrt() + exact_fit
@@ -283,7 +447,7 @@ def levenberg_marquardt(
         if bool(done.all()):
             break
     hessian = restrict(lin.hessian, free)
-    exact = restrict(exact_hessian(state, data, lin), free)
+    exact = restrict(lin.exact_hessian, free)
     converged = done & torch.isfinite(lin.cost)
     return Solution(state, lin.cost, converged, iterations, hessian, exact)
 

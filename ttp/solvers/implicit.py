@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 
 from ._inputs import Correspondences
-from ._weak_perspective import State, exact_hessian, half_gradient, linearise, restrict
+from ._weak_perspective import State, free_indices, gradient_vjp, linearise, restrict
 
 
 def _pseudo_solve(H: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -107,16 +107,16 @@ class ImplicitSolution(torch.autograd.Function):
                 "(create_graph=True) through a solve is not differentiable"
             )
         (u, v, T, Bs, gamma, t_in, ls_in, R, t, ls, c, *saved_hessian) = ctx.saved_tensors
-        free = torch.tensor(ctx.free, dtype=torch.bool, device=u.device)
+        free = ctx.free
         needs = ctx.needs_input_grad[1:8]
 
-        state = State(R, t, ls, c)
+        state = State(R, t if free[3] else t_in, ls if free[5] else ls_in, c)
         data = Correspondences(u, v, T, Bs, gamma)
         with torch.no_grad():
             if saved_hessian:
                 H = saved_hessian[0]
             else:
-                H = restrict(exact_hessian(state, data, linearise(state, data)), free)
+                H = restrict(linearise(state, data).exact_hessian, free)
             local = torch.cat(
                 (
                     rotation_gradient_to_local(grad_rotation, R),
@@ -127,27 +127,16 @@ class ImplicitSolution(torch.autograd.Function):
                 dim=-1,
             )
             lam = _pseudo_solve(H, restrict(local, free))
-
-        grads: list[torch.Tensor | None] = [None] * 7
-        if any(needs):
-            with torch.enable_grad():
-                leaves = [
-                    x.detach().requires_grad_(n)
-                    for x, n in zip((u, v, T, Bs, gamma, t_in, ls_in), needs, strict=True)
-                ]
-                lu, lv, lT, lB, lg, lt, lls = leaves
-                state_g = State(R, t if ctx.free[3] else lt, ls if ctx.free[5] else lls, c)
-                g = restrict(half_gradient(state_g, Correspondences(lu, lv, lT, lB, lg)), free)
-                wanted = [x for x, n in zip(leaves, needs, strict=True) if n]
-                found = torch.autograd.grad(g, wanted, grad_outputs=-lam, allow_unused=True)
-            it = iter(found)
-            grads = [next(it) if n else None for n in needs]
-            grads = [
-                torch.zeros_like(x) if n and gr is None else gr
-                for x, n, gr in zip((u, v, T, Bs, gamma, t_in, ls_in), needs, grads, strict=True)
-            ]
-        if needs[5] and not ctx.free[3]:
-            grads[5] = grads[5] + grad_translation
-        if needs[6] and not ctx.free[5]:
-            grads[6] = grads[6] + grad_log_scale
+            index = free_indices(free, u.device)
+            if index is not None:  # zero in the held-fixed coordinates
+                lam = lam.new_zeros(lam.shape[0], len(free)).index_copy(1, index, lam)
+            found = gradient_vjp(state, data, lam)
+        grads = [x if n else None for x, n in zip(found, needs, strict=True)]
+        # a held-fixed translation or scale is an input of the objective and passes through to
+        # the output; a solved one is not
+        for i, (solved, grad_out) in enumerate(
+            ((free[3], grad_translation), (free[5], grad_log_scale))
+        ):
+            if needs[5 + i]:
+                grads[5 + i] = torch.zeros_like(grad_out) if solved else grads[5 + i] + grad_out
         return (None, *grads, None, None, None, None, None)

@@ -246,7 +246,7 @@ _OPTIMIZER_KWARGS = {
 def _stationary(
     final: wp.State,
     data: Correspondences,
-    free: torch.Tensor,
+    free: tuple[bool, ...],
     spread: torch.Tensor,
     solve_similarity: bool,
 ) -> torch.Tensor:
@@ -272,7 +272,7 @@ def _stationary(
 def theseus_solve(
     data: Correspondences,
     *,
-    free: torch.Tensor,
+    free: tuple[bool, ...],
     init: str,
     scale_mode: str,
     max_iters: int,
