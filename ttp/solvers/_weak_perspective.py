@@ -15,6 +15,7 @@ selects the solved coordinates (the rest are held fixed).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import torch
@@ -54,37 +55,6 @@ def project(state: State, points: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     rotated = points @ state.rotation.transpose(-1, -2)
     scale = state.log_scale.exp()
     return rotated, scale[:, None, None] * rotated[..., :2] + state.translation[:, None, :]
-
-
-def camera_fixed_ridge(state: State, data: Correspondences, mom: Moments) -> torch.Tensor:
-    r"""(B, K) the ridge solution for c with the camera of ``state`` fixed (no graph), from the
-    moments:
-
-    .. math::
-        c = \Big(s^2 \sum_i v_i B_i^	op Q B_i + \gamma I\Big)^{-1} s \sum_i v_i
-        (P R B_i)^	op (u_i - t - s P R T_i), \qquad Q = R^	op P^	op P R,
-
-    factorised with a relative jitter of ``eps`` times the mean diagonal (defined when
-    ``gamma = 0`` and a mode is invisible)."""
-    R, t, log_s, _ = state
-    batch, k = data.points2d.shape[0], data.num_modes
-    s = log_s.exp()
-    rows = s[:, None, None] * R[:, :2]  # (B, 2, 3): s P R
-    gram = mom.gram[:, :-1, :-1].reshape(batch, 3, k + 1, 3, k + 1)[:, :, 1:, :, 1:]
-    normal = torch.einsum("bex,bey,bxkyl->bkl", rows, rows, gram)
-    lifted = mom.lifted[..., : 3 * (k + 1)].unflatten(-1, (3, k + 1))
-    template = lifted[..., 0]  # (N, 3) or (B, N, 3)
-    r = data.points2d - t[:, None] - template @ rows.mT
-    vr = data.visibility[..., None] * r  # (B, N, 2)
-    equation = "nak,bne->beak" if lifted.ndim == 3 else "bnak,bne->beak"
-    moment = torch.einsum(equation, lifted[..., 1:], vr)  # (B, 2, 3, K)
-    rhs = torch.einsum("bea,beak->bk", rows, moment)
-    tiny = torch.finfo(normal.dtype)
-    jitter = tiny.eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1) + tiny.tiny
-    eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
-    system = normal + (data.ridge_weight + jitter[:, None])[..., None] * eye
-    L = torch.linalg.cholesky(system)
-    return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
 
 
 def jacobian(state: State, rotated: torch.Tensor, rotated_basis: torch.Tensor) -> torch.Tensor:
@@ -161,28 +131,74 @@ _CROSS = torch.tensor(
 )
 
 
+class _Constants(NamedTuple):
+    """The state-independent parts of :func:`lifted_jacobian` and :func:`_second_order` for
+    K modes, built once per (K, dtype, device)."""
+
+    cross: torch.Tensor  # (3, 2, 3): P [e_j]_x
+    uses_shape: torch.Tensor  # (D, 1): 1 for the rows whose derivative is along X = T + B c
+    modes: torch.Tensor  # (D, K+1): coefficient row k picks mode k
+    constant: torch.Tensor  # (D, 2, 1): the translation rows' constant column
+    rotation_block: torch.Tensor  # (6, 9): sum Y rho^T (3 x 2) -> sym(.) - tr(.) I
+    vee: torch.Tensor  # (6, 3): sum W rho^T (3 x 2) -> vee of its antisymmetric part, times 2
+    scale_row: torch.Tensor  # (D,): the scale row's share of J^T V r (half on the diagonal)
+
+
+@functools.lru_cache(maxsize=32)
+def _constants(k: int, dtype: torch.dtype, device: torch.device) -> _Constants:
+    d = 6 + k
+    like = {"dtype": dtype, "device": device}
+    uses_shape = torch.zeros(d, 1, **like)
+    uses_shape[[0, 1, 2, 5]] = 1.0
+    modes = torch.zeros(d, k + 1, **like)
+    modes[6:, 1:] = torch.eye(k, **like)
+    constant = torch.zeros(d, 2, 1, **like)
+    constant[3, 0] = constant[4, 1] = 1.0
+    # entry (a, e) of a 3 x 2 matrix O is index 2a + e; rho's third entry is 0
+    rotation_block = torch.zeros(6, 3, 3, **like)
+    for a in range(3):
+        for e in range(2):
+            rotation_block[2 * a + e, a, e] += 0.5
+            rotation_block[2 * a + e, e, a] += 0.5
+    for e in range(2):  # minus the trace
+        rotation_block[3 * e, torch.arange(3), torch.arange(3)] -= 1.0
+    vee = torch.zeros(6, 3, **like)
+    vee[5, 0], vee[4, 1], vee[1, 2], vee[2, 2] = -1.0, 1.0, 1.0, -1.0
+    scale_row = torch.ones(d, **like)
+    scale_row[3:5] = 0.0
+    scale_row[5] = 0.5
+    return _Constants(
+        _CROSS[:, :2].to(**like),
+        uses_shape,
+        modes,
+        constant,
+        rotation_block.reshape(6, 9),
+        vee,
+        scale_row,
+    )
+
+
 def lifted_jacobian(state: State) -> torch.Tensor:
     r"""(B, D, 2, M) the Jacobian of the projections in the lifted points: the derivative of
     :math:`\hat u_i` along local coordinate p, image row e, is ``F[:, p, e] @ lifted_i``.
 
     Rotation: :math:`s P [e_j]_\times R X_i`; translation: the constant column; log-scale:
     :math:`s P R X_i`; coefficient k: :math:`s P R B_{ik}`, where :math:`X_i = [T_i\ B_i]
-    (1, c)` and P keeps the image rows."""
+    (1, c)` and P keeps the image rows: each row is a (2, 3) matrix times a weight on the
+    modes, :math:`F_{p,e,(a,k)} = A_{p,e,a}\, \alpha_{p,k}`."""
     R, c = state.rotation, state.coefficients
     batch, k = c.shape
+    const = _constants(k, c.dtype, c.device)
     s = state.log_scale.exp()[:, None, None, None]
-    rows = R[:, :2]  # (B, 2, 3)
-    cross = _CROSS.to(R)[:, :2] @ R[:, None]  # (B, 3, 2, 3)
-    pose = s * torch.cat((cross, rows[:, None]), 1)  # (B, 4, 2, 3): rotation, log-scale
+    rows = R[:, None, :2]  # (B, 1, 2, 3): P R
+    A = torch.cat(
+        (const.cross @ R[:, None], rows.new_zeros(batch, 2, 2, 3), rows.expand(-1, 1 + k, -1, -1)),
+        1,
+    )  # (B, D, 2, 3)
     c1 = torch.cat((c.new_ones(batch, 1), c), -1)  # (B, K+1)
-    pose = pose[..., None] * c1[:, None, None, None, :]  # (B, 4, 2, 3, K+1)
-    modes = torch.eye(k + 1, dtype=c.dtype, device=c.device)[1:]  # (K, K+1)
-    coefs = (s * rows[:, None])[..., None] * modes[None, :, None, None, :]  # (B, K, 2, 3, K+1)
-    translation = c.new_zeros(batch, 2, 2, 3, k + 1)
-    F = torch.cat((pose[:, :3], translation, pose[:, 3:], coefs), 1).flatten(-2)
-    constant = c.new_zeros(6 + k, 2, 1)
-    constant[3, 0] = constant[4, 1] = 1.0
-    return torch.cat((F, constant.expand(batch, -1, -1, -1)), -1)
+    alpha = const.uses_shape * c1[:, None] + const.modes  # (B, D, K+1)
+    F = ((s * A)[..., None] * alpha[:, :, None, None, :]).flatten(-2)
+    return torch.cat((F, const.constant.expand(batch, -1, -1, -1)), -1)
 
 
 class Linearisation(NamedTuple):
@@ -226,31 +242,57 @@ def _second_order(state: State, moment: torch.Tensor, data_gradient: torch.Tenso
     the Gauss-Newton one, from ``moment`` = sum_i v_i r_i lifted_i^T and ``data_gradient`` =
     J^T V r. With rho_i = v_i s (r_i, 0): the rotation block ``sym(sum Y rho^T) - (sum
     Y.rho) I``, the rotation-coefficient block ``sum_i (R B_ik) x rho_i``, and the scale's row
-    and column ``J^T V r`` (the projections are linear in s up to the factor e^sigma)."""
+    and column ``J^T V r`` (the projections are linear in s up to the factor e^sigma). Built
+    as ``P + P^T`` from its upper rows."""
     R, c = state.rotation, state.coefficients
     batch, k = c.shape
+    const = _constants(k, c.dtype, c.device)
     s = state.log_scale.exp()
     per_mode = moment[..., :-1].reshape(batch, 2, 3, k + 1)
     # sum_i (R E_ik) rho_i^T for the template (k = 0) and each mode, rho's two image columns
-    rotated = s[:, None, None, None] * torch.einsum("bxa,beak->bkxe", R, per_mode)  # (B,K+1,3,2)
+    rotated = torch.einsum("bxa,beak->bkxe", s[:, None, None] * R, per_mode)  # (B, K+1, 3, 2)
     c1 = torch.cat((c.new_ones(batch, 1), c), -1)
-    outer = torch.einsum("bk,bkxe->bxe", c1, rotated)  # (B, 3, 2): sum_i Y_i rho_i^T
-    outer = torch.cat((outer, outer.new_zeros(batch, 3, 1)), -1)
-    dot = outer[:, 0, 0] + outer[:, 1, 1]
-    eye = torch.eye(3, dtype=R.dtype, device=R.device)
-    S = R.new_zeros(batch, 6 + k, 6 + k)
-    S[:, :3, :3] = 0.5 * (outer + outer.transpose(-1, -2)) - dot[:, None, None] * eye
-    S[:, :3, 5] = S[:, 5, :3] = data_gradient[:, :3]
-    S[:, 5, 5] = data_gradient[:, 5]
-    if k:
-        S[:, 5, 6:] = S[:, 6:, 5] = data_gradient[:, 6:]
-        M = rotated[:, 1:]  # (B, K, 3, 2)
-        cross = torch.stack(
-            (-M[..., 2, 1], M[..., 2, 0], M[..., 0, 1] - M[..., 1, 0]), dim=-1
-        )  # (B, K, 3): sum_i (R B_ik) x rho_i, rho_i's third entry being 0
-        S[:, :3, 6:] = cross.transpose(-1, -2)
-        S[:, 6:, :3] = cross
-    return S
+    outer = (c1[:, None] @ rotated.flatten(-2)).squeeze(1)  # (B, 6): sum_i Y_i rho_i^T
+    rotation = 0.5 * (outer @ const.rotation_block).reshape(batch, 3, 3)
+    cross = rotated[:, 1:].flatten(-2) @ const.vee  # (B, K, 3): sum_i (R B_ik) x rho_i
+    top = torch.cat(
+        (rotation, rotation.new_zeros(batch, 3, 2), data_gradient[:, :3, None], cross.mT), -1
+    )
+    scale = (const.scale_row * data_gradient)[:, None]
+    scale[:, :, :3] = 0.0
+    P = torch.cat((top, top.new_zeros(batch, 2, 6 + k), scale, top.new_zeros(batch, k, 6 + k)), 1)
+    return P + P.mT
+
+
+def camera_fixed_ridge(state: State, data: Correspondences, mom: Moments) -> torch.Tensor:
+    r"""(B, K) the ridge solution for c with the camera of ``state`` fixed (no graph), from the
+    moments:
+
+    .. math::
+        c = \Big(s^2 \sum_i v_i B_i^	op Q B_i + \gamma I\Big)^{-1} s \sum_i v_i
+        (P R B_i)^	op (u_i - t - s P R T_i), \qquad Q = R^	op P^	op P R,
+
+    factorised with a relative jitter of ``eps`` times the mean diagonal (defined when
+    ``gamma = 0`` and a mode is invisible)."""
+    R, t, log_s, _ = state
+    batch, k = data.points2d.shape[0], data.num_modes
+    s = log_s.exp()
+    rows = s[:, None, None] * R[:, :2]  # (B, 2, 3): s P R
+    gram = mom.gram[:, :-1, :-1].reshape(batch, 3, k + 1, 3, k + 1)[:, :, 1:, :, 1:]
+    normal = torch.einsum("bex,bey,bxkyl->bkl", rows, rows, gram)
+    lifted = mom.lifted[..., : 3 * (k + 1)].unflatten(-1, (3, k + 1))
+    template = lifted[..., 0]  # (N, 3) or (B, N, 3)
+    r = data.points2d - t[:, None] - template @ rows.mT
+    vr = data.visibility[..., None] * r  # (B, N, 2)
+    equation = "nak,bne->beak" if lifted.ndim == 3 else "bnak,bne->beak"
+    moment = torch.einsum(equation, lifted[..., 1:], vr)  # (B, 2, 3, K)
+    rhs = torch.einsum("bea,beak->bk", rows, moment)
+    tiny = torch.finfo(normal.dtype)
+    jitter = tiny.eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1) + tiny.tiny
+    eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
+    system = normal + (data.ridge_weight + jitter[:, None])[..., None] * eye
+    L = torch.linalg.cholesky(system)
+    return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
 
 
 class DataGradients(NamedTuple):
@@ -475,8 +517,9 @@ def closed_form_pose(
     mean2 = (w[..., None] * points2d).sum(1) / total[:, None]
     X = points3d - mean3[:, None]
     u = points2d - mean2[:, None]
-    cov = torch.einsum("bn,bni,bnj->bij", w, X, X)
-    cross = torch.einsum("bn,bni,bnj->bij", w, u, X)  # (B, 2, 3)
+    wX = w[..., None] * X
+    cov = wX.mT @ X
+    cross = u.mT @ wX  # (B, 2, 3)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     ridge = torch.finfo(w.dtype).eps * cov.diagonal(dim1=-2, dim2=-1).sum(-1) + 1e-30
     A = torch.linalg.solve(cov + ridge[:, None, None] * eye, cross.transpose(-1, -2))
