@@ -95,18 +95,29 @@ def _vee(m: torch.Tensor) -> torch.Tensor:
     )
 
 
+# hat(w) = w @ _HAT, as (3, 9): row j is [e_j]_x flattened
+_HAT = torch.tensor(
+    [
+        [0, 0, 0, 0, 0, -1, 0, 1, 0],
+        [0, 0, 1, 0, 0, 0, -1, 0, 0],
+        [0, -1, 0, 1, 0, 0, 0, 0, 0],
+    ],
+    dtype=torch.float64,
+)
+
+
 def _combine(
     w: torch.Tensor, identity: torch.Tensor, skew: torch.Tensor, outer: torch.Tensor
 ) -> torch.Tensor:
-    """``identity * I + skew * hat(w) + outer * w w^T`` for (...,) coefficient tensors."""
-    x, y, z = w.unbind(-1)
-    a, b, c = identity, skew, outer
-    rows = (
-        torch.stack((a + c * x * x, c * x * y - b * z, c * x * z + b * y), dim=-1),
-        torch.stack((c * x * y + b * z, a + c * y * y, c * y * z - b * x), dim=-1),
-        torch.stack((c * x * z - b * y, c * y * z + b * x, a + c * z * z), dim=-1),
+    """``identity * I + skew * hat(w) + outer * w w^T`` for (...,) coefficient tensors, as a
+    few whole-tensor operations (the solvers call it in their inner loop)."""
+    hat = (w @ _HAT.to(w)).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return (
+        identity[..., None, None] * eye
+        + skew[..., None, None] * hat
+        + outer[..., None, None] * (w[..., :, None] * w[..., None, :])
     )
-    return torch.stack(rows, dim=-2)
 
 
 def so3_exp(axis_angle: torch.Tensor) -> torch.Tensor:
