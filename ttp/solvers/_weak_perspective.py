@@ -88,8 +88,8 @@ class Moments(NamedTuple):
 
 def lift(data: Correspondences) -> torch.Tensor:
     r"""(N, M) or, with a per-sample template or basis, (B, N, M): the lifted points
-    :math:`eta_i = (\mathrm{vec}[T_i\ B_{i1} \dots B_{iK}], 1)`, M = 3(K + 1) + 1, entry
-    ``3 a + k`` holding coordinate a of mode k (mode 0 the template)."""
+    :math:`\beta_i = (\mathrm{vec}[T_i\ B_{i1} \dots B_{iK}], 1)`, M = 3(K + 1) + 1, entry
+    ``(K + 1) a + k`` holding coordinate a of mode k (mode 0 the template)."""
     template, basis = data.template, data.basis
     if template.ndim != basis.ndim - 1:  # one is per sample: both are, for the concatenation
         batch = data.points2d.shape[0]
@@ -102,8 +102,8 @@ def lift(data: Correspondences) -> torch.Tensor:
 
 def moments(data: Correspondences) -> Moments:
     r"""The lifted points (:func:`lift`) and their visibility-weighted Gram matrix. Every
-    column of the projections' Jacobian at any state is linear in :math:`eta_i`
-    (:func:`lifted_jacobian`), so the Gauss-Newton matrix :math:`J^	op V J` is a product of
+    column of the projections' Jacobian at any state is linear in :math:`\beta_i`
+    (:func:`lifted_jacobian`), so the Gauss-Newton matrix :math:`J^\top V J` is a product of
     small matrices with the Gram matrix: its cost does not grow with N."""
     lifted = lift(data)
     weighted = data.visibility[..., None] * lifted  # (B, N, M)
@@ -201,6 +201,12 @@ def lifted_jacobian(state: State) -> torch.Tensor:
     return torch.cat((F, const.constant.expand(batch, -1, -1, -1)), -1)
 
 
+def projection_matrix(F: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """(B, 2, M) the projections in the lifted points, ``u_hat_i = A @ lifted_i``: the
+    log-scale row of the lifted Jacobian ``F`` (which is ``s P R X_i``) plus ``t``."""
+    return torch.cat((F[:, 5, :, :-1], translation[..., None]), -1)
+
+
 class Linearisation(NamedTuple):
     """The objective at a state and its models (halved: l/2's derivatives)."""
 
@@ -218,8 +224,7 @@ def linearise(state: State, data: Correspondences, mom: Moments | None = None) -
     mom = moments(data) if mom is None else mom
     F = lifted_jacobian(state)
     batch, d = F.shape[:2]
-    # the projections are the log-scale column plus t: u_hat_i = A lifted_i
-    A = torch.cat((F[:, 5, :, :-1], state.translation[..., None]), -1)  # (B, 2, M)
+    A = projection_matrix(F, state.translation)
     projected = apply_lifted(mom.lifted, A)
     vr = data.visibility[..., None] * (data.points2d - projected)
     moment = vr.mT @ mom.lifted  # (B, 2, M)
@@ -269,8 +274,8 @@ def camera_fixed_ridge(state: State, data: Correspondences, mom: Moments) -> tor
     moments:
 
     .. math::
-        c = \Big(s^2 \sum_i v_i B_i^	op Q B_i + \gamma I\Big)^{-1} s \sum_i v_i
-        (P R B_i)^	op (u_i - t - s P R T_i), \qquad Q = R^	op P^	op P R,
+        c = \Big(s^2 \sum_i v_i B_i^\top Q B_i + \gamma I\Big)^{-1} s \sum_i v_i
+        (P R B_i)^\top (u_i - t - s P R T_i), \qquad Q = R^\top P^\top P R,
 
     factorised with a relative jitter of ``eps`` times the mean diagonal (defined when
     ``gamma = 0`` and a mode is invisible)."""
@@ -308,22 +313,22 @@ class DataGradients(NamedTuple):
 
 
 def gradient_vjp(state: State, data: Correspondences, direction: torch.Tensor) -> DataGradients:
-    r"""The derivatives of :math:`f = -\lambda^	op g` with respect to the data, where
+    r"""The derivatives of :math:`f = -\lambda^\top g` with respect to the data, where
     :math:`g` is the gradient of l/2 in the local coordinates at ``state`` and
     :math:`\lambda` = ``direction`` (B, D), in closed form (no autograd graph).
 
-    In the lifted points (:func:`lift`) the projections are :math:`\hat u_i = A eta_i` and
-    their derivative along :math:`\lambda` is :math:`J_i\lambda = \Lambda eta_i`,
+    In the lifted points (:func:`lift`) the projections are :math:`\hat u_i = A \beta_i` and
+    their derivative along :math:`\lambda` is :math:`J_i\lambda = \Lambda \beta_i`,
     :math:`\Lambda = \sum_p \lambda_p F_p` (:func:`lifted_jacobian`), so :math:`f = \sum_i
-    v_i (\Lambdaeta_i)\cdot r_i - \gamma\,\lambda_c\cdot c` with :math:`r_i = u_i - A
-    eta_i`. Its derivatives: :math:`v_i \Lambdaeta_i` in :math:`u_i`,
-    :math:`(\Lambdaeta_i)\cdot r_i` in :math:`v_i`, and :math:`v_i (\Lambda^	op r_i -
-    A^	op \Lambdaeta_i)` in :math:`eta_i`, whose entries are the template's and the
+    v_i (\Lambda\beta_i)\cdot r_i - \gamma\,\lambda_c\cdot c` with :math:`r_i = u_i - A
+    \beta_i`. Its derivatives: :math:`v_i \Lambda\beta_i` in :math:`u_i`,
+    :math:`(\Lambda\beta_i)\cdot r_i` in :math:`v_i`, and :math:`v_i (\Lambda^\top r_i -
+    A^\top \Lambda\beta_i)` in :math:`\beta_i`, whose entries are the template's and the
     basis' (A and :math:`\Lambda` depend on the state only).
     """
     batch, k = state.coefficients.shape
     F = lifted_jacobian(state)
-    A = torch.cat((F[:, 5, :, :-1], state.translation[..., None]), -1)  # (B, 2, M)
+    A = projection_matrix(F, state.translation)
     m = F.shape[-1]
     along = (direction[:, None] @ F.reshape(batch, 6 + k, 2 * m)).reshape(batch, 2, m)
     lifted = lift(data)

@@ -9,7 +9,8 @@ At a minimiser :math:`\theta^*(\phi)` of :math:`l(\theta, \phi)` the gradient
 
 The backward therefore solves one (D x D) linear system per sample, :math:`H\lambda =
 \partial L/\partial\theta^*`, and returns the vector-Jacobian product :math:`-\lambda^\top
-\partial g/\partial\phi`, formed by one autograd pass through the analytic gradient ``g``.
+\partial g/\partial\phi`, in closed form (``_weak_perspective.gradient_vjp``: products of small
+matrices with the N points, no autograd graph).
 :math:`H` is the exact Hessian (Gauss-Newton plus the residuals' second-order terms), so the
 gradient is exact for noisy, non-zero-residual problems too, where a Gauss-Newton backward (as
 in Theseus' implicit mode) is only approximate. No Hessian is built by double-backward, no
