@@ -26,6 +26,15 @@ The slow peers run ``benchmark.pedantic`` with 1-3 rounds. At B=64 a ``theseus.A
 round is abandoned once it passes 60 s; the skip and its reason land in the JSON's
 ``"skipped"`` list.
 
+``test_pose_deform_scaling`` times the default ``ttp`` solve alone at N = 162, 642 and 2562
+(subdivisions 2, 3, 4 of the same icosphere) and B in {1, 8, 64}, group ``ttp scaling N=<N> B=<B>``.
+
+``extra_info`` of the ``ttp`` benchmarks (and ``original_ttp``'s ``aten_ops``), from one more
+call outside the timing: ``aten_ops``, the aten operator calls of one forward + backward
+(torch.profiler events, nested calls and views included; the layer is bound by dispatch, so
+its time follows this count), and ``iterations_mean`` / ``iterations_max``, the solver's own
+iteration counts on the problem.
+
 ``extra_info`` of each benchmark (from the outputs of the timed call, evaluated by one common
 float64 function): ``rot_err_median_deg``, ``rot_err_max_deg``, ``frac_rot_err_within_2deg``
 against the ground truth; ``mean_cost`` (the mean over the batch of ``l`` at the outputs) next to
@@ -74,6 +83,8 @@ def _smoke() -> bool:
 SMOKE = _smoke()
 BATCHES = (1,) if SMOKE else (1, 8, 64)
 SUBDIVISIONS = 1 if SMOKE else 3  # 42 or 642 vertices
+#: the template sizes of the scaling benchmark: 162, 642 and 2562 vertices (42 in smoke runs)
+SCALING_SUBDIVISIONS = (1,) if SMOKE else (2, 3, 4)
 MODES = 2 if SMOKE else 16
 GAMMA = 1e-2
 NOISE = 0.005
@@ -101,10 +112,11 @@ class Problem(NamedTuple):
 
 
 @functools.cache
-def make_problem(batch: int, seed: int = 0) -> Problem:
-    """The benchmark problem for ``batch`` (built in float64, rounded to float32)."""
+def make_problem(batch: int, seed: int = 0, subdivisions: int = SUBDIVISIONS) -> Problem:
+    """The benchmark problem for ``batch`` (built in float64, rounded to float32) on the
+    icosphere of ``subdivisions`` (642 vertices at 3)."""
     g = torch.Generator().manual_seed(seed)
-    T = icosphere_template(subdivisions=SUBDIVISIONS)
+    T = icosphere_template(subdivisions=subdivisions)
     basis = identifiable_basis(T, MODES, generator=g)
     c = torch.randn(batch, MODES, generator=g, dtype=torch.float64)
     R, t, s = random_cameras(batch, generator=g, scale_range=(0.3, 0.8), translation_std=0.2)
@@ -159,6 +171,26 @@ def accuracy(problem: Problem, outputs: tuple[torch.Tensor, ...], grads) -> dict
         "mean_cost_joint_min": problem.joint_min_cost.mean().item(),
         "grads_finite": all(bool(torch.isfinite(g).all()) for g in grads),
     }
+
+
+def dispatch_profile(step: Callable[[], object]) -> dict:
+    """``{"aten_ops": n}``: the aten operator calls (torch.profiler events, nested calls and
+    views included) of one call of ``step``, which the layer's time follows where it is bound
+    by dispatch rather than arithmetic."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        step()
+    return {"aten_ops": sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))}
+
+
+def iteration_counts(problem: Problem, backend: str) -> dict:
+    """The solver's own iteration counts on ``problem`` (mean and max over the batch)."""
+    out = PoseDeformSolver(gamma=GAMMA, backend=backend)(
+        problem.u, problem.template, problem.basis, problem.visibility
+    )
+    it = out.iterations.double()
+    return {"iterations_mean": it.mean().item(), "iterations_max": int(it.max().item())}
 
 
 Solve = Callable[
@@ -278,6 +310,34 @@ def test_pose_deform(benchmark, impl: str, batch: int) -> None:
     except RoundTimeout as timeout:
         _skip(impl, batch, f"one round exceeds {ROUND_DEADLINE_S[batch]:.0f} s ({timeout})")
     benchmark.extra_info.update(accuracy(problem, outputs, grads))
+    if impl in ("ttp", "ttp.theseus", "original_ttp"):  # one more call, outside the timing
+        benchmark.extra_info.update(dispatch_profile(step))
+    if impl.startswith("ttp"):
+        benchmark.extra_info.update(iteration_counts(problem, impl.partition(".")[2] or "native"))
+
+
+@pytest.mark.parametrize("batch", BATCHES)
+@pytest.mark.parametrize("subdivisions", SCALING_SUBDIVISIONS)
+def test_pose_deform_scaling(benchmark, subdivisions: int, batch: int) -> None:
+    """How the default solve's time, operator calls and iterations grow with B and N."""
+    problem = make_problem(batch, subdivisions=subdivisions)
+    n = problem.u.shape[1]
+    benchmark.group = f"ttp scaling N={n} B={batch}"
+    solver = PoseDeformSolver(gamma=GAMMA)
+    u, T, basis = (
+        x.clone().requires_grad_(True) for x in (problem.u, problem.template, problem.basis)
+    )
+
+    def step():
+        out = solver(u, T, basis, problem.visibility)
+        loss = sum(x.square().sum() for x in (out.rotation, out.translation, out.scale))
+        loss = loss + out.coefficients.square().sum()
+        return torch.autograd.grad(loss, (u, T, basis))
+
+    benchmark.extra_info.update(impl="ttp", batch=batch, num_points=n, num_modes=MODES)
+    benchmark(step)
+    benchmark.extra_info.update(dispatch_profile(step))
+    benchmark.extra_info.update(iteration_counts(problem, "native"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -291,9 +351,13 @@ def format_accuracy(report: dict) -> str:
         groups.setdefault(entry["group"], []).append(entry)
     header = (
         f"{'impl':<20}{'median':>12}{'rot med':>9}{'rot max':>9}{'<=2deg':>8}"
-        f"{'mean l':>11}{'l joint min':>13}{'l truth':>10}{'grads':>7}"
+        f"{'mean l':>11}{'l joint min':>13}{'l truth':>10}{'grads':>7}{'ops':>8}{'iters':>7}"
     )
+    scaling = []
     for group, entries in groups.items():
+        if group.startswith("ttp scaling"):
+            scaling += entries
+            continue
         lines += ["", f"== {group}", header]
         for e in sorted(entries, key=lambda e: e["stats"]["median"]):
             i = e["extra_info"]
@@ -303,10 +367,28 @@ def format_accuracy(report: dict) -> str:
                 f"{i['frac_rot_err_within_2deg']:>8.2f}{i['mean_cost']:>11.5f}"
                 f"{i['mean_cost_joint_min']:>13.5f}{i['mean_cost_ground_truth']:>10.5f}"
                 f"{'ok' if i['grads_finite'] else 'NaN':>7}"
+                f"{i.get('aten_ops', ''):>8}{_iterations(i):>7}"
+            )
+    if scaling:
+        lines += ["", "== ttp scaling", f"{'N':>6}{'B':>5}{'median':>12}{'ops':>8}{'iters':>7}"]
+        for e in sorted(
+            scaling, key=lambda e: (e["extra_info"]["num_points"], e["extra_info"]["batch"])
+        ):
+            i = e["extra_info"]
+            lines.append(
+                f"{i['num_points']:>6}{i['batch']:>5}{e['stats']['median'] * 1e3:>9.1f} ms"
+                f"{i['aten_ops']:>8}{_iterations(i):>7}"
             )
     for skipped in report.get("skipped", []):
         lines.append(f"skipped {skipped['impl']} in {skipped['group']}: {skipped['reason']}")
     return "\n".join(lines[1:])
+
+
+def _iterations(info: dict) -> str:
+    """``mean/max`` iterations, or empty for a peer that does not report them."""
+    if "iterations_mean" not in info:
+        return ""
+    return f"{info['iterations_mean']:.1f}/{info['iterations_max']}"
 
 
 if __name__ == "__main__":
