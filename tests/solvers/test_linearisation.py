@@ -18,7 +18,7 @@ from ttp.solvers._inputs import prepare
 from ttp.solvers._weak_perspective import State, gradient_vjp, linearise
 
 F64 = torch.float64
-CASES = ["shared", "batched template", "batched basis", "rigid", "gamma per sample"]
+CASES = ["shared", "batched template", "batched basis", "both batched", "rigid", "gamma per sample"]
 
 
 def _case(name: str, seed: int = 0):
@@ -30,8 +30,9 @@ def _case(name: str, seed: int = 0):
     def randn(*shape):
         return torch.randn(*shape, generator=g, dtype=F64)
 
-    T = randn(batch, n, 3) if name == "batched template" else randn(n, 3)
-    basis = randn(batch, k, n, 3) if name == "batched basis" else randn(k, n, 3)
+    T = randn(batch, n, 3) if name in ("batched template", "both batched") else randn(n, 3)
+    per_sample = name in ("batched basis", "both batched")
+    basis = randn(batch, k, n, 3) if per_sample else randn(k, n, 3)
     u, v = randn(batch, n, 2), torch.rand(batch, n, generator=g, dtype=F64)
     gamma = torch.rand(batch, generator=g, dtype=F64) if name == "gamma per sample" else 0.3
     R = random_rotation(batch, generator=g, dtype=F64)
@@ -128,3 +129,38 @@ def test_gradient_vjp_equals_autograd(name):
         ours = getattr(closed, field)
         ref = torch.zeros_like(ours) if ref is None else ref
         torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-12, msg=field)
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["shared", "per sample"])
+def test_empty_batch_backward(batched):
+    """B = 0: the solve and its backward give empty outputs and zero-size or zero gradients."""
+    from ttp.solvers import PoseDeformSolver
+
+    g = torch.Generator().manual_seed(3)
+    T = torch.randn(0, 9, 3, dtype=F64) if batched else torch.randn(9, 3, generator=g, dtype=F64)
+    basis = torch.randn(2, 9, 3, generator=g, dtype=F64).requires_grad_()
+    u = torch.zeros(0, 9, 2, dtype=F64, requires_grad=True)
+    T = T.requires_grad_()
+    out = PoseDeformSolver(gamma=0.1)(u, T, basis)
+    assert out.rotation.shape == (0, 3, 3) and out.coefficients.shape == (0, 2)
+    loss = out.rotation.sum() + out.coefficients.sum() + out.vertices.sum()
+    gu, gT, gB = torch.autograd.grad(loss, (u, T, basis), allow_unused=True)
+    assert gu.shape == u.shape
+    for grad in (gT, gB):
+        assert grad is None or bool((grad == 0).all())
+
+
+def test_float32_linearisation_matches_float64():
+    """In float32 the model agrees with the float64 one to float32 rounding (the Gram-matrix
+    assembly loses no more than the direct sums)."""
+    inputs, state = _case("shared", seed=5)
+    R, t, s, c = state
+    lin64 = linearise(State(R, t, s.log(), c), prepare(*inputs, check_values=True))
+    cast = [x.float() if isinstance(x, torch.Tensor) else x for x in inputs]
+    lin32 = linearise(
+        State(R.float(), t.float(), s.log().float(), c.float()),
+        prepare(*cast, check_values=True),
+    )
+    for a, b in zip(lin32, lin64, strict=True):
+        scale = b.abs().max()
+        assert (a.double() - b).abs().max() <= 1e-5 * scale

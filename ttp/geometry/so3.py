@@ -95,24 +95,15 @@ def _vee(m: torch.Tensor) -> torch.Tensor:
     )
 
 
-# hat(w) = w @ _HAT, as (3, 9): row j is [e_j]_x flattened
-_HAT = torch.tensor(
-    [
-        [0, 0, 0, 0, 0, -1, 0, 1, 0],
-        [0, 0, 1, 0, 0, 0, -1, 0, 0],
-        [0, -1, 0, 1, 0, 0, 0, 0, 0],
-    ],
-    dtype=torch.float64,
-)
-
-
 def _combine(
     w: torch.Tensor, identity: torch.Tensor, skew: torch.Tensor, outer: torch.Tensor
 ) -> torch.Tensor:
     """``identity * I + skew * hat(w) + outer * w w^T`` for (...,) coefficient tensors, as a
     few whole-tensor operations (the solvers call it in their inner loop)."""
-    hat = (w @ _HAT.to(w)).unflatten(-1, (3, 3))
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    # row j of hat(w)^T is w x e_j (element-wise: no matmul, so no TF32 rounding on GPUs)
+    rows = w[..., None, :].expand(*w.shape[:-1], 3, 3)
+    hat = -torch.linalg.cross(rows, eye.expand_as(rows))
     return (
         identity[..., None, None] * eye
         + skew[..., None, None] * hat

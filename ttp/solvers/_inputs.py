@@ -12,7 +12,7 @@ from ttp.geometry.validation import ShapeError, as_dtype_of, check_tensor, forma
 
 class Correspondences(NamedTuple):
     """Validated solver inputs. Template and basis stay shared when they are shared: the
-    math broadcasts them (see ``deform`` and ``rotate_basis``) instead of copying them per
+    math broadcasts them (see ``deform``) instead of copying them per
     sample.
 
     Attributes:
@@ -54,11 +54,6 @@ class Correspondences(NamedTuple):
             return template
         equation = "knd,bk->bnd" if self.basis.ndim == 3 else "bknd,bk->bnd"
         return template + torch.einsum(equation, self.basis, coefficients)
-
-    def rotate_basis(self, rotation: torch.Tensor) -> torch.Tensor:
-        """(B, K, N, 3) the basis vectors in the camera frame, ``R B_ik``."""
-        equation = "knd,bed->bkne" if self.basis.ndim == 3 else "bknd,bed->bkne"
-        return torch.einsum(equation, self.basis, rotation)
 
 
 def _check_unbatched_or_batched(

@@ -114,33 +114,42 @@ def explains_data(data: Correspondences, cost: torch.Tensor) -> torch.Tensor:
 
 
 def ridge_coefficients(
-    data: Correspondences, rotation: torch.Tensor, translation: torch.Tensor, scale: torch.Tensor
+    data: Correspondences,
+    rotation: torch.Tensor,
+    translation: torch.Tensor,
+    scale: torch.Tensor,
+    mom: wp.Moments | None = None,
 ) -> torch.Tensor:
     r"""(B, K) the ridge solution for c with the camera fixed (differentiable in everything).
 
     .. math::
         c = \Big(\sum_i v_i M_i^\top M_i + \gamma I\Big)^{-1} \sum_i v_i M_i^\top
-        \big(u_i - t - s (R T_i)_{xy}\big), \qquad M_i = s\,(R B_i)_{xy}
+        \big(u_i - t - s (R T_i)_{xy}\big), \qquad M_i = s\,(R B_i)_{xy},
 
-    solved by a batched Cholesky factorisation (a relative jitter of ``eps`` times the mean
-    diagonal keeps it defined when ``gamma = 0`` and a mode is invisible).
+    the normal matrix from the data's Gram matrix in lifted coordinates
+    (:func:`~ttp.solvers._weak_perspective.moments`, computed when ``mom`` is None):
+    :math:`\sum_i v_i M_i^\top M_i = \sum_{e} \sum_{x, y} A_{ex} A_{ey} \sum_i v_i
+    B_{ikx} B_{ily}` with :math:`A = s (R)_{xy}`. Solved by a batched Cholesky factorisation
+    (a relative jitter of ``eps`` times the mean diagonal keeps it defined when
+    ``gamma = 0`` and a mode is invisible).
     """
     k = data.num_modes
+    batch = data.points2d.shape[0]
     if k == 0:
-        return data.points2d.new_zeros(data.points2d.shape[0], 0)
-    batch, n = data.points2d.shape[:2]
-    # M_i = s (R B_i)_xy for the image rows only: (B, K, N, 2), flattened to (B, K, 2N).
-    rows = scale[:, None, None] * rotation[:, :2]  # (B, 2, 3)
-    equation = "knd,bed->bkne" if data.basis.ndim == 3 else "bknd,bed->bkne"
-    M = torch.einsum(equation, data.basis, rows).reshape(batch, k, 2 * n)
-    r0 = data.points2d - translation[:, None] - data.template @ rows.transpose(-1, -2)
-    vM = (M.reshape(batch, k, n, 2) * data.visibility[:, None, :, None]).reshape(batch, k, 2 * n)
-    normal = vM @ M.transpose(-1, -2)
-    rhs = (vM @ r0.reshape(batch, 2 * n, 1)).squeeze(-1)
-    gamma = data.ridge_weight
+        return data.points2d.new_zeros(batch, 0)
+    mom = wp.moments(data) if mom is None else mom
+    rows = scale[:, None, None] * rotation[:, :2]  # (B, 2, 3): s P R
+    gram = mom.gram[:, :-1, :-1].reshape(batch, 3, k + 1, 3, k + 1)[:, :, 1:, :, 1:]
+    normal = torch.einsum("bex,bey,bxkyl->bkl", rows, rows, gram)
+    modes = mom.lifted[..., : 3 * (k + 1)].unflatten(-1, (3, k + 1))  # (.., N, 3, K+1)
+    r0 = data.points2d - translation[:, None] - modes[..., 0] @ rows.mT
+    vr = data.visibility[..., None] * r0  # (B, N, 2)
+    equation = "nak,bne->beak" if modes.ndim == 3 else "bnak,bne->beak"
+    rhs = torch.einsum("bea,beak->bk", rows, torch.einsum(equation, modes[..., 1:], vr))
+    finfo = torch.finfo(normal.dtype)
+    jitter = finfo.eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1) + finfo.tiny
     eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
-    jitter = torch.finfo(normal.dtype).eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1)
-    system = normal + (gamma + jitter[:, None] + torch.finfo(normal.dtype).tiny)[..., None] * eye
+    system = normal + (data.ridge_weight + jitter[:, None])[..., None] * eye
     L = torch.linalg.cholesky(system)
     return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
 
@@ -162,14 +171,11 @@ def initial_state(
     dtype, device = data.points2d.dtype, data.points2d.device
     c = data.points2d.new_zeros(batch, k)
     mean, log_std = fixed_similarity(data) if fixed is None else fixed
-    if init == "closed_form" and k and mom is None:
-        mom = wp.moments(data)
     if init == "closed_form":
-        points = wp.shape_points(wp.State(None, None, None, c), data)
-        R, t, s = wp.closed_form_pose(data.points2d, points, data.visibility)
+        R, t, s = wp.closed_form_pose(data.points2d, data.deform(c), data.visibility)
         log_s = s.log()
         if k:
-            c = wp.camera_fixed_ridge(wp.State(R, t, log_s, c), data, mom)
+            c = ridge_coefficients(data, R, t, s, mom)
     else:
         if init == "random":
             R = random_rotation(batch, generator=generator, dtype=dtype).to(device)

@@ -45,39 +45,6 @@ def select(mask: torch.Tensor, a: State, b: State) -> State:
     )
 
 
-def shape_points(state: State, data: Correspondences) -> torch.Tensor:
-    """(B, N, 3) object-frame points ``T + B c``."""
-    return data.deform(state.coefficients)
-
-
-def project(state: State, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rotated points Y (B, N, 3) and projections (B, N, 2)."""
-    rotated = points @ state.rotation.transpose(-1, -2)
-    scale = state.log_scale.exp()
-    return rotated, scale[:, None, None] * rotated[..., :2] + state.translation[:, None, :]
-
-
-def jacobian(state: State, rotated: torch.Tensor, rotated_basis: torch.Tensor) -> torch.Tensor:
-    """(B, D, N, 2) Jacobian of the projections in the local coordinates, parameters first so
-    that ``J^T V J`` is one batched matrix product without copies."""
-    s = state.log_scale.exp()
-    sY = s[:, None, None] * rotated
-    x, y, z = sY.unbind(-1)  # (B, N) each
-    batch, n = x.shape
-    k = rotated_basis.shape[1]
-    J = rotated.new_zeros(batch, 6 + k, n, 2)
-    J[:, 0, :, 1] = -z  # omega_x
-    J[:, 1, :, 0] = z  # omega_y
-    J[:, 2, :, 0] = -y  # omega_z
-    J[:, 2, :, 1] = x
-    J[:, 3, :, 0] = 1.0  # t_x
-    J[:, 4, :, 1] = 1.0  # t_y
-    J[:, 5] = sY[..., :2]  # log-scale
-    if k:
-        J[:, 6:] = s[:, None, None, None] * rotated_basis[..., :2]
-    return J
-
-
 class Moments(NamedTuple):
     """The data's second moments, fixed during a solve, from which every Gauss-Newton model is
     assembled without touching the N points (see :func:`moments`)."""
@@ -89,7 +56,9 @@ class Moments(NamedTuple):
 def lift(data: Correspondences) -> torch.Tensor:
     r"""(N, M) or, with a per-sample template or basis, (B, N, M): the lifted points
     :math:`\beta_i = (\mathrm{vec}[T_i\ B_{i1} \dots B_{iK}], 1)`, M = 3(K + 1) + 1, entry
-    ``(K + 1) a + k`` holding coordinate a of mode k (mode 0 the template)."""
+    ``(K + 1) a + k`` holding coordinate a of mode k (mode 0 the template). Shared when the
+    template and the basis are; when one of them is per sample, the other is copied per
+    sample here (the lifted points need both side by side)."""
     template, basis = data.template, data.basis
     if template.ndim != basis.ndim - 1:  # one is per sample: both are, for the concatenation
         batch = data.points2d.shape[0]
@@ -145,6 +114,7 @@ class _Constants(NamedTuple):
 
 
 @functools.lru_cache(maxsize=32)
+@torch.inference_mode(False)  # cached: never inference tensors, whatever the first caller's mode
 def _constants(k: int, dtype: torch.dtype, device: torch.device) -> _Constants:
     d = 6 + k
     like = {"dtype": dtype, "device": device}
@@ -178,6 +148,11 @@ def _constants(k: int, dtype: torch.dtype, device: torch.device) -> _Constants:
     )
 
 
+def _with_template(coefficients: torch.Tensor) -> torch.Tensor:
+    """(B, K+1) the weights of the template and the modes in ``X = T + B c``: ``(1, c)``."""
+    return torch.cat((coefficients.new_ones(coefficients.shape[0], 1), coefficients), -1)
+
+
 def lifted_jacobian(state: State) -> torch.Tensor:
     r"""(B, D, 2, M) the Jacobian of the projections in the lifted points: the derivative of
     :math:`\hat u_i` along local coordinate p, image row e, is ``F[:, p, e] @ lifted_i``.
@@ -195,7 +170,7 @@ def lifted_jacobian(state: State) -> torch.Tensor:
         (const.cross @ R[:, None], rows.new_zeros(batch, 2, 2, 3), rows.expand(-1, 1 + k, -1, -1)),
         1,
     )  # (B, D, 2, 3)
-    c1 = torch.cat((c.new_ones(batch, 1), c), -1)  # (B, K+1)
+    c1 = _with_template(c)
     alpha = const.uses_shape * c1[:, None] + const.modes  # (B, D, K+1)
     F = ((s * A)[..., None] * alpha[:, :, None, None, :]).flatten(-2)
     return torch.cat((F, const.constant.expand(batch, -1, -1, -1)), -1)
@@ -255,11 +230,11 @@ def _second_order(state: State, moment: torch.Tensor, data_gradient: torch.Tenso
     s = state.log_scale.exp()
     per_mode = moment[..., :-1].reshape(batch, 2, 3, k + 1)
     # sum_i (R E_ik) rho_i^T for the template (k = 0) and each mode, rho's two image columns
-    rotated = torch.einsum("bxa,beak->bkxe", s[:, None, None] * R, per_mode)  # (B, K+1, 3, 2)
-    c1 = torch.cat((c.new_ones(batch, 1), c), -1)
-    outer = (c1[:, None] @ rotated.flatten(-2)).squeeze(1)  # (B, 6): sum_i Y_i rho_i^T
+    mode_moments = torch.einsum("bxa,beak->bkxe", s[:, None, None] * R, per_mode)  # (B, K+1, 3, 2)
+    c1 = _with_template(c)
+    outer = (c1[:, None] @ mode_moments.flatten(-2)).squeeze(1)  # (B, 6): sum_i Y_i rho_i^T
     rotation = 0.5 * (outer @ const.rotation_block).reshape(batch, 3, 3)
-    cross = rotated[:, 1:].flatten(-2) @ const.vee  # (B, K, 3): sum_i (R B_ik) x rho_i
+    cross = mode_moments[:, 1:].flatten(-2) @ const.vee  # (B, K, 3): sum_i (R B_ik) x rho_i
     top = torch.cat(
         (rotation, rotation.new_zeros(batch, 3, 2), data_gradient[:, :3, None], cross.mT), -1
     )
@@ -267,37 +242,6 @@ def _second_order(state: State, moment: torch.Tensor, data_gradient: torch.Tenso
     scale[:, :, :3] = 0.0
     P = torch.cat((top, top.new_zeros(batch, 2, 6 + k), scale, top.new_zeros(batch, k, 6 + k)), 1)
     return P + P.mT
-
-
-def camera_fixed_ridge(state: State, data: Correspondences, mom: Moments) -> torch.Tensor:
-    r"""(B, K) the ridge solution for c with the camera of ``state`` fixed (no graph), from the
-    moments:
-
-    .. math::
-        c = \Big(s^2 \sum_i v_i B_i^\top Q B_i + \gamma I\Big)^{-1} s \sum_i v_i
-        (P R B_i)^\top (u_i - t - s P R T_i), \qquad Q = R^\top P^\top P R,
-
-    factorised with a relative jitter of ``eps`` times the mean diagonal (defined when
-    ``gamma = 0`` and a mode is invisible)."""
-    R, t, log_s, _ = state
-    batch, k = data.points2d.shape[0], data.num_modes
-    s = log_s.exp()
-    rows = s[:, None, None] * R[:, :2]  # (B, 2, 3): s P R
-    gram = mom.gram[:, :-1, :-1].reshape(batch, 3, k + 1, 3, k + 1)[:, :, 1:, :, 1:]
-    normal = torch.einsum("bex,bey,bxkyl->bkl", rows, rows, gram)
-    lifted = mom.lifted[..., : 3 * (k + 1)].unflatten(-1, (3, k + 1))
-    template = lifted[..., 0]  # (N, 3) or (B, N, 3)
-    r = data.points2d - t[:, None] - template @ rows.mT
-    vr = data.visibility[..., None] * r  # (B, N, 2)
-    equation = "nak,bne->beak" if lifted.ndim == 3 else "bnak,bne->beak"
-    moment = torch.einsum(equation, lifted[..., 1:], vr)  # (B, 2, 3, K)
-    rhs = torch.einsum("bea,beak->bk", rows, moment)
-    tiny = torch.finfo(normal.dtype)
-    jitter = tiny.eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1) + tiny.tiny
-    eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
-    system = normal + (data.ridge_weight + jitter[:, None])[..., None] * eye
-    L = torch.linalg.cholesky(system)
-    return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
 
 
 class DataGradients(NamedTuple):
@@ -367,17 +311,25 @@ def gradient_vjp(state: State, data: Correspondences, direction: torch.Tensor) -
     )
 
 
+@functools.lru_cache(maxsize=32)
+@torch.inference_mode(False)
 def free_indices(free: tuple[bool, ...], device: torch.device) -> torch.Tensor | None:
-    """The solved coordinates' indices, or None when every coordinate is solved."""
+    """The solved coordinates' indices (built once per pattern and device), or None when
+    every coordinate is solved."""
     return None if all(free) else torch.tensor([i for i, f in enumerate(free) if f], device=device)
+
+
+def expand_free(delta: torch.Tensor, free: tuple[bool, ...]) -> torch.Tensor:
+    """(B, D) from (B, D_free) values of the ``free`` coordinates, zero in the others."""
+    index = free_indices(free, delta.device)
+    if index is None:
+        return delta
+    return delta.new_zeros(delta.shape[0], len(free)).index_copy(1, index, delta)
 
 
 def retract(state: State, delta: torch.Tensor, free: tuple[bool, ...]) -> State:
     """Move ``state`` by the local step ``delta`` (B, D_free) in the ``free`` coordinates."""
-    full = delta
-    index = free_indices(free, delta.device)
-    if index is not None:
-        full = delta.new_zeros(delta.shape[0], len(free)).index_copy(1, index, delta)
+    full = expand_free(delta, free)
     rotation = so3_exp(full[:, :3]) @ state.rotation
     return State(
         rotation,

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 
 from ._inputs import Correspondences
-from ._weak_perspective import State, free_indices, gradient_vjp, linearise, restrict
+from ._weak_perspective import State, expand_free, gradient_vjp, linearise, restrict
 
 
 def _pseudo_solve(H: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -128,10 +128,7 @@ class ImplicitSolution(torch.autograd.Function):
                 dim=-1,
             )
             lam = _pseudo_solve(H, restrict(local, free))
-            index = free_indices(free, u.device)
-            if index is not None:  # zero in the held-fixed coordinates
-                lam = lam.new_zeros(lam.shape[0], len(free)).index_copy(1, index, lam)
-            found = gradient_vjp(state, data, lam)
+            found = gradient_vjp(state, data, expand_free(lam, free))  # 0 where held fixed
         grads = [x if n else None for x, n in zip(found, needs, strict=True)]
         # a held-fixed translation or scale is an input of the objective and passes through to
         # the output; a solved one is not

@@ -73,9 +73,10 @@ def _residual_jacobians(cost) -> tuple[list[torch.Tensor], torch.Tensor]:
     """The Jacobians of the weighted residual for the optimised variables, in Theseus'
     right-perturbation convention, and the residual."""
     data, state = _data_and_state(cost)
-    rotated, projected = wp.project(state, wp.shape_points(state, data))
-    W = data.rotate_basis(state.rotation)
-    J = wp.jacobian(state, rotated, W).permute(0, 2, 3, 1)  # (B, N, 2, 6 + K), left
+    F, lifted = wp.lifted_jacobian(state), wp.lift(data)
+    projected = wp.apply_lifted(lifted, wp.projection_matrix(F, state.translation))
+    equation = "bpem,nm->bnep" if lifted.ndim == 2 else "bpem,bnm->bnep"
+    J = torch.einsum(equation, F, lifted)  # (B, N, 2, 6 + K), left perturbation
     J = -cost.root_visibility.tensor[..., None, None] * J
     b = J.shape[0]
     blocks = {
@@ -118,8 +119,9 @@ def _cost_function_class():
 
         def error(self):
             data, state = _data_and_state(self)
-            _, projected = wp.project(state, wp.shape_points(state, data))
-            return _weighted_residual(self, data, projected)
+            F = wp.lifted_jacobian(state)
+            A = wp.projection_matrix(F, state.translation)
+            return _weighted_residual(self, data, wp.apply_lifted(wp.lift(data), A))
 
         def jacobians(self):
             return _residual_jacobians(self)
