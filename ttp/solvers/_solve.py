@@ -114,42 +114,33 @@ def explains_data(data: Correspondences, cost: torch.Tensor) -> torch.Tensor:
 
 
 def ridge_coefficients(
-    data: Correspondences,
-    rotation: torch.Tensor,
-    translation: torch.Tensor,
-    scale: torch.Tensor,
-    mom: wp.Moments | None = None,
+    data: Correspondences, rotation: torch.Tensor, translation: torch.Tensor, scale: torch.Tensor
 ) -> torch.Tensor:
     r"""(B, K) the ridge solution for c with the camera fixed (differentiable in everything).
 
     .. math::
         c = \Big(\sum_i v_i M_i^\top M_i + \gamma I\Big)^{-1} \sum_i v_i M_i^\top
-        \big(u_i - t - s (R T_i)_{xy}\big), \qquad M_i = s\,(R B_i)_{xy},
+        \big(u_i - t - s (R T_i)_{xy}\big), \qquad M_i = s\,(R B_i)_{xy}
 
-    the normal matrix from the data's Gram matrix in lifted coordinates
-    (:func:`~ttp.solvers._weak_perspective.moments`, computed when ``mom`` is None):
-    :math:`\sum_i v_i M_i^\top M_i = \sum_{e} \sum_{x, y} A_{ex} A_{ey} \sum_i v_i
-    B_{ikx} B_{ily}` with :math:`A = s (R)_{xy}`. Solved by a batched Cholesky factorisation
-    (a relative jitter of ``eps`` times the mean diagonal keeps it defined when
-    ``gamma = 0`` and a mode is invisible).
+    solved by a batched Cholesky factorisation (a relative jitter of ``eps`` times the mean
+    diagonal keeps it defined when ``gamma = 0`` and a mode is invisible).
     """
     k = data.num_modes
-    batch = data.points2d.shape[0]
     if k == 0:
-        return data.points2d.new_zeros(batch, 0)
-    mom = wp.moments(data) if mom is None else mom
-    rows = scale[:, None, None] * rotation[:, :2]  # (B, 2, 3): s P R
-    gram = mom.gram[:, :-1, :-1].reshape(batch, 3, k + 1, 3, k + 1)[:, :, 1:, :, 1:]
-    normal = torch.einsum("bex,bey,bxkyl->bkl", rows, rows, gram)
-    modes = mom.lifted[..., : 3 * (k + 1)].unflatten(-1, (3, k + 1))  # (.., N, 3, K+1)
-    r0 = data.points2d - translation[:, None] - modes[..., 0] @ rows.mT
-    vr = data.visibility[..., None] * r0  # (B, N, 2)
-    equation = "nak,bne->beak" if modes.ndim == 3 else "bnak,bne->beak"
-    rhs = torch.einsum("bea,beak->bk", rows, torch.einsum(equation, modes[..., 1:], vr))
-    finfo = torch.finfo(normal.dtype)
-    jitter = finfo.eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1) + finfo.tiny
+        return data.points2d.new_zeros(data.points2d.shape[0], 0)
+    batch, n = data.points2d.shape[:2]
+    # M_i = s (R B_i)_xy for the image rows only: (B, K, N, 2), flattened to (B, K, 2N).
+    rows = scale[:, None, None] * rotation[:, :2]  # (B, 2, 3)
+    equation = "knd,bed->bkne" if data.basis.ndim == 3 else "bknd,bed->bkne"
+    M = torch.einsum(equation, data.basis, rows).reshape(batch, k, 2 * n)
+    r0 = data.points2d - translation[:, None] - data.template @ rows.transpose(-1, -2)
+    vM = (M.reshape(batch, k, n, 2) * data.visibility[:, None, :, None]).reshape(batch, k, 2 * n)
+    normal = vM @ M.transpose(-1, -2)
+    rhs = (vM @ r0.reshape(batch, 2 * n, 1)).squeeze(-1)
+    gamma = data.ridge_weight
     eye = torch.eye(k, dtype=normal.dtype, device=normal.device)
-    system = normal + (data.ridge_weight + jitter[:, None])[..., None] * eye
+    jitter = torch.finfo(normal.dtype).eps * normal.diagonal(dim1=-2, dim2=-1).mean(-1)
+    system = normal + (gamma + jitter[:, None] + torch.finfo(normal.dtype).tiny)[..., None] * eye
     L = torch.linalg.cholesky(system)
     return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
 
@@ -160,13 +151,11 @@ def initial_state(
     init: str,
     scale_mode: str,
     generator: torch.Generator | None,
-    mom: wp.Moments | None = None,
     fixed: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> wp.State:
     """The start of the LM solve (no autograd graph). ``closed_form``: the affine camera fit
-    of the template, then the ridge solve for c with that camera fixed. ``mom`` and ``fixed``
-    (:func:`~ttp.solvers._weak_perspective.moments` and :func:`fixed_similarity` of ``data``)
-    are computed when None."""
+    of the template, then the ridge solve for c with that camera fixed. ``fixed`` (the
+    :func:`fixed_similarity` of ``data``) is computed when None."""
     batch, k = data.points2d.shape[0], data.num_modes
     dtype, device = data.points2d.dtype, data.points2d.device
     c = data.points2d.new_zeros(batch, k)
@@ -175,7 +164,7 @@ def initial_state(
         R, t, s = wp.closed_form_pose(data.points2d, data.deform(c), data.visibility)
         log_s = s.log()
         if k:
-            c = ridge_coefficients(data, R, t, s, mom)
+            c = ridge_coefficients(data, R, t, s)
     else:
         if init == "random":
             R = random_rotation(batch, generator=generator, dtype=dtype).to(device)
@@ -257,7 +246,6 @@ def solve(data: Correspondences, options: SolveOptions, initial: wp.State | None
                 init=init,
                 scale_mode=scale_mode,
                 generator=generator,
-                mom=mom,
                 fixed=(fixed_t.detach(), fixed_log_s.detach()),
             )
         elif scale_mode == "std":  # the fixed translation and scale are the data's
