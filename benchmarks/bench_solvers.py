@@ -232,6 +232,22 @@ def _theseus_autodiff(problem: Problem) -> Solve:
     return solve
 
 
+def forward_backward(solve: Solve, problem: Problem) -> Callable[[], tuple]:
+    """The timed call: one solve and the gradient of the sum of squares of its outputs with
+    respect to ``u``, the template and the basis; returns ``(outputs, gradients)``."""
+    u, T, basis = (
+        x.clone().requires_grad_(True) for x in (problem.u, problem.template, problem.basis)
+    )
+
+    def step():
+        R, t, s, c = solve(u, problem.visibility, T, basis)
+        loss = R.square().sum() + t.square().sum() + s.square().sum() + c.square().sum()
+        grads = torch.autograd.grad(loss, (u, T, basis))
+        return (R.detach(), t.detach(), s.detach(), c.detach()), grads
+
+    return step
+
+
 class Impl(NamedTuple):
     build: Callable[[Problem], Solve]
     #: None: pytest-benchmark's calibration; else pedantic (rounds, warmup rounds) by batch
@@ -280,16 +296,7 @@ def test_pose_deform(benchmark, impl: str, batch: int) -> None:
     problem = make_problem(batch)
     spec = IMPLS[impl]
     solve = spec.build(problem)
-    u, T, basis = (
-        x.clone().requires_grad_(True) for x in (problem.u, problem.template, problem.basis)
-    )
-    v = problem.visibility
-
-    def step():
-        R, t, s, c = solve(u, v, T, basis)
-        loss = R.square().sum() + t.square().sum() + s.square().sum() + c.square().sum()
-        grads = torch.autograd.grad(loss, (u, T, basis))
-        return (R.detach(), t.detach(), s.detach(), c.detach()), grads
+    step = forward_backward(solve, problem)
 
     benchmark.extra_info.update(
         impl=impl,
@@ -323,17 +330,7 @@ def test_pose_deform_scaling(benchmark, subdivisions: int, batch: int) -> None:
     problem = make_problem(batch, subdivisions=subdivisions)
     n = problem.u.shape[1]
     benchmark.group = f"ttp scaling N={n} B={batch}"
-    solver = PoseDeformSolver(gamma=GAMMA)
-    u, T, basis = (
-        x.clone().requires_grad_(True) for x in (problem.u, problem.template, problem.basis)
-    )
-
-    def step():
-        out = solver(u, T, basis, problem.visibility)
-        loss = sum(x.square().sum() for x in (out.rotation, out.translation, out.scale))
-        loss = loss + out.coefficients.square().sum()
-        return torch.autograd.grad(loss, (u, T, basis))
-
+    step = forward_backward(_ttp("native")(problem), problem)
     benchmark.extra_info.update(impl="ttp", batch=batch, num_points=n, num_modes=MODES)
     benchmark(step)
     benchmark.extra_info.update(dispatch_profile(step))

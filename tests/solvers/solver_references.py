@@ -190,28 +190,22 @@ def local_half_gradient(
     translation: torch.Tensor,
     scale: torch.Tensor,
     coefficients: torch.Tensor,
-    u: torch.Tensor,
-    template: torch.Tensor,
-    basis: torch.Tensor | None,
-    visibility: torch.Tensor | None,
-    gamma: float | torch.Tensor,
+    *data: object,
 ) -> torch.Tensor:
     """(B, 6 + K) the gradient of l/2 in the local coordinates (omega, dt, d log s, dc) at 0,
     by autograd through :func:`objective_torch` (rotation ``(I + hat(omega)) R``, exact to
-    first order), itself differentiable in every input (``create_graph``)."""
+    first order), itself differentiable in every input (``create_graph``). ``data``: the
+    arguments of :func:`objective_torch` after the coefficients (u, template, basis,
+    visibility, gamma)."""
     batch, k = coefficients.shape
-    delta = u.new_zeros(batch, 6 + k, requires_grad=True)
-    rotated = (torch.eye(3, dtype=u.dtype) + _hat(delta[:, :3])) @ rotation
+    delta = rotation.new_zeros(batch, 6 + k, requires_grad=True)
+    rotated = (torch.eye(3, dtype=rotation.dtype) + _hat(delta[:, :3])) @ rotation
     value = objective_torch(
         rotated,
         translation + delta[:, 3:5],
         scale * delta[:, 5].exp(),
         coefficients + delta[:, 6:],
-        u,
-        template,
-        basis,
-        visibility,
-        gamma,
+        *data,
     )
     (g,) = torch.autograd.grad(0.5 * value.sum(), delta, create_graph=True)
     return g
