@@ -18,8 +18,9 @@ soft silhouette ``blur_radius = sigma * log(1 / 1e-4 - 1)``, 8 faces per pixel a
 ``sigmoid_alpha_blend``'s silhouette ``1 - prod(1 - sigmoid(-d / sigma))``), so
 ``benchmarks/compare.py`` prints ratios from one run. PyTorch3D has no CPU wheel for this torch
 and builds from source for 20 minutes or more; where it is absent, its figures measured by the
-issue's author on this machine kind (B = 8, 1280 faces, 128 x 128, 2 threads) are recorded in
-``extra_info["pytorch3d_anchor_ms"]`` of the matching ``ttp`` entry instead.
+issue's author on this machine kind (B = 8, 1280 faces, 128 x 128, 2 threads, forward +
+backward) are recorded in ``extra_info["pytorch3d_anchor_ms"]`` of the matching ``ttp`` entry
+instead.
 
 ``extra_info["peak_memory_mb"]`` of each ``ttp`` entry: the growth of the peak resident memory
 of a fresh Python process over one call (Linux ``VmHWM`` after the call, reset just before it,
@@ -57,10 +58,13 @@ SIZES = (32,) if SMOKE else (128, 256)
 SIGMA = 1e-4
 MIN_PROBABILITY = 1e-4
 
-#: PyTorch3D 0.7 CPU figures from the issue (B = 8, 1280 faces, 128 x 128, 2 threads), in ms
+#: PyTorch3D 0.7.9 built from source on a 2-core machine of this benchmark's kind (B = 8, the
+#: bird's 1280 faces, 128 x 128, 2 threads), forward + backward, in ms: hard rasterisation
+#: with 1 face per pixel, and the soft silhouette with 8 faces per pixel. (Figures of
+#: 1300 + 2200 and 1500 + 16000 ms recorded here earlier came from a slower machine.)
 PYTORCH3D_ANCHOR_MS = {
-    ("rasterize K=1", 128): {"forward": 1300.0, "backward": 2200.0},
-    ("soft_silhouette", 128): {"forward": 1500.0, "backward": 16000.0},
+    ("rasterize K=1", 128): {"forward+backward": 1160.0},
+    ("soft_silhouette", 128): {"forward+backward": 5340.0},
 }
 
 try:
@@ -191,11 +195,9 @@ def test_render(benchmark, impl: str, op: str, size: int, backward: bool) -> Non
     value = benchmark.pedantic(call, rounds=rounds, warmup_rounds=0 if SMOKE else 1)
     assert torch.isfinite(value)
     if impl == "ttp":
-        anchor = PYTORCH3D_ANCHOR_MS.get((op, size))
+        anchor = PYTORCH3D_ANCHOR_MS.get((op, size), {}).get(benchmark.group.split()[-1])
         if anchor is not None and not HAVE_PYTORCH3D:
-            benchmark.extra_info["pytorch3d_anchor_ms"] = anchor["forward"] + (
-                anchor["backward"] if backward else 0.0
-            )
+            benchmark.extra_info["pytorch3d_anchor_ms"] = anchor
         if not SMOKE and not benchmark.disabled:
             benchmark.extra_info["peak_memory_mb"] = peak_memory_mb(op, size, backward)
 

@@ -107,8 +107,8 @@ def fit(verts, faces, target, start, args):
         silhouette = render(verts, faces, camera(), args.size, args.sigma)
         loss = (silhouette - target).square().sum()
         iou = hard_iou(silhouette.detach(), target)
-        history.append({"loss": float(loss), "iou": iou})
-        bar.set_postfix(loss=f"{float(loss):.1f}", iou=f"{iou:.3f}")
+        history.append({"loss": float(loss.detach()), "iou": iou})
+        bar.set_postfix(loss=f"{history[-1]['loss']:.1f}", iou=f"{iou:.3f}")
         if iou >= args.stop_iou:  # this camera is the result
             break
         loss.backward()

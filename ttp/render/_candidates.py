@@ -6,6 +6,11 @@ those pairs are tested. The number of pairs is the summed bounding-box area, whi
 pixels the mesh covers, not with the image size times the face count. The pairs are generated
 with ``repeat_interleave`` in one pass, so there is no Python loop over faces or pixels: it is
 the limit of tile binning with one-pixel tiles, and needs no tile size to tune.
+
+:func:`row_chunks` lists the same pixels as runs along image rows, cut into chunks of a fixed
+width, for kernels whose per-pixel terms are affine along a row (the soft silhouette's): each
+chunk is one column of ``(chunk, C)`` tensors, so the per-face terms broadcast instead of
+being gathered per pixel.
 """
 
 from __future__ import annotations
@@ -67,7 +72,8 @@ def cross2(ax: torch.Tensor, ay: torch.Tensor, bx: torch.Tensor, by: torch.Tenso
 
 def face_corners(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """``(B, F, 3, 3)`` corner coordinates ``[b, f, corner, xyz]``."""
-    return verts[:, faces]
+    # index_select (its backward an index_add) is several times faster than verts[:, faces]
+    return verts.index_select(1, faces.reshape(-1)).view(*verts.shape[:1], *faces.shape, 3)
 
 
 def signed_area2(corners: torch.Tensor) -> torch.Tensor:
@@ -141,11 +147,14 @@ def bbox_candidates(
         count = torch.where(keep, nx * ny, torch.zeros_like(nx)).reshape(-1)
         total = int(count.sum())
         face = torch.repeat_interleave(torch.arange(batch * num_faces, device=xy.device), count)
-        start = torch.cumsum(count, 0) - count
-        offset = torch.arange(total, device=xy.device) - start[face]
-        row_len = nx.reshape(-1)[face]
-        col = x0.reshape(-1)[face] + offset % row_len
-        row = y0.reshape(-1)[face] + offset // row_len
+        # per face: the first pair's index, the box's width and its corner, gathered at once
+        per_face = torch.stack(
+            (torch.cumsum(count, 0) - count, nx.reshape(-1), x0.reshape(-1), y0.reshape(-1)), 1
+        ).index_select(0, face)
+        offset = torch.arange(total, device=xy.device) - per_face[:, 0]
+        row_len = per_face[:, 1]
+        col = per_face[:, 2] + offset % row_len
+        row = per_face[:, 3] + offset // row_len
         batch_idx = face // num_faces
         pixel = (batch_idx * height + row) * width + col
         x = (2 * col.to(xy.dtype) + 1) / width - 1
@@ -181,3 +190,96 @@ def renderable_faces(
         if cull_backfaces:
             keep &= area2 < 0
     return area2, keep
+
+
+class RowChunks(NamedTuple):
+    """Runs of ``width`` consecutive pixels of one image row, covering the pixels near a face.
+
+    Chunk ``c`` covers the pixels ``col + j``, ``j < width``, of one row: ``face`` indexes the
+    flattened ``B * F`` faces, and ``base`` is the pixel ``j = 0`` in a ``(B * H, pitch)``
+    buffer, ``pitch = W + width``, whose last ``width`` columns catch the pixels that lie
+    past the image's right edge; ``x0``, ``y0`` are the NDC coordinates of pixel ``j = 0``
+    (a pixel step is ``2 / W`` in x). The pixels of a chunk beyond the face's run are farther
+    from the face than the margin, so a renderer's own distance test leaves them out.
+    """
+
+    face: torch.Tensor
+    base: torch.Tensor
+    x0: torch.Tensor
+    y0: torch.Tensor
+    width: int
+    pitch: int
+
+
+def _band_extent(
+    xy: torch.Tensor, y: torch.Tensor, margin: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """x extent of the triangles ``xy (R, 3, 2)`` within the bands ``[y - margin, y + margin]``
+    (``+inf, -inf`` where a triangle misses its band): the extremes of the polygon
+    triangle-and-band, whose corners are the triangle's corners in the band and the edges'
+    crossings of the band's two lines."""
+    big = torch.finfo(xy.dtype).max
+    lo, hi = (y - margin)[:, None], (y + margin)[:, None]
+    px, py = xy[..., 0], xy[..., 1]  # (R, 3)
+    in_band = (py >= lo) & (py <= hi)
+    xmin = torch.where(in_band, px, big).amin(1)
+    xmax = torch.where(in_band, px, -big).amax(1)
+    qx, qy = px.roll(-1, 1), py.roll(-1, 1)  # the edges' far ends
+    for line in (lo, hi):
+        t = (line - py) / (qy - py)  # inf or nan for an edge along the line: no crossing
+        crosses = (t >= 0) & (t <= 1)
+        x = px + t * (qx - px)
+        xmin = torch.minimum(xmin, torch.where(crosses, x, big).amin(1))
+        xmax = torch.maximum(xmax, torch.where(crosses, x, -big).amax(1))
+    return xmin, xmax
+
+
+def row_chunks(
+    corners: torch.Tensor,
+    keep: torch.Tensor,
+    height: int,
+    width: int,
+    margin: float = 0.0,
+    chunk: int = 8,
+) -> RowChunks:
+    """The pixels whose centres lie within ``margin`` of each kept face, as row chunks.
+
+    Each face's rows are those of its bounding box grown by ``margin``; in each row the run
+    is the face's x extent within ``margin`` of the row (a superset of the pixels within
+    ``margin`` of the face, tighter than the box), cut into chunks of ``chunk`` pixels. A
+    renderer evaluates all chunks as ``(chunk, C)`` tensors whose per-face terms broadcast
+    from ``(C,)``: no per-pixel gather, and the long dimension innermost.
+
+    Args:
+        corners: (B, F, 3, 3) face corners (read without gradients).
+        keep: (B, F) bool, the faces to consider.
+        height, width: image size.
+        margin: NDC distance.
+        chunk: pixels per chunk.
+    """
+    with torch.no_grad():
+        batch, num_faces = corners.shape[:2]
+        device = corners.device
+        xy = corners[..., :2].detach().reshape(batch * num_faces, 6).contiguous().view(-1, 3, 2)
+        # a sliver of slack so that rounding in the extents never drops a pixel at the margin
+        grow = margin + 1e-6 * (1 + margin)
+        y_lo, y_hi = _pixel_range(xy[..., 1].amin(1) - grow, xy[..., 1].amax(1) + grow, height)
+        num_rows = torch.where(keep.reshape(-1), (y_hi - y_lo + 1).clamp(min=0), 0)
+        face = torch.repeat_interleave(torch.arange(batch * num_faces, device=device), num_rows)
+        first_row = (torch.cumsum(num_rows, 0) - num_rows - y_lo).index_select(0, face)
+        row = torch.arange(face.numel(), device=device) - first_row
+        y = (2 * row.to(xy.dtype) + 1) / height - 1
+        xmin, xmax = _band_extent(xy.view(-1, 6).index_select(0, face).view(-1, 3, 2), y, grow)
+        x_lo, x_hi = _pixel_range(xmin - grow, xmax + grow, width)
+        num_chunks = (x_hi - x_lo + chunk).clamp(min=0) // chunk
+        row_of = torch.repeat_interleave(torch.arange(face.numel(), device=device), num_chunks)
+        first_chunk = torch.cumsum(num_chunks, 0) - num_chunks
+        # per row: its face, row, and its first chunk's first column as if it were chunk 0
+        per_row = torch.stack((face, row, x_lo - chunk * first_chunk), 1).index_select(0, row_of)
+        face, row = per_row[:, 0], per_row[:, 1]
+        col = per_row[:, 2] + chunk * torch.arange(row_of.numel(), device=device)
+        pitch = width + chunk
+        base = ((face // num_faces) * height + row) * pitch + col
+        x0 = (2 * col.to(xy.dtype) + 1) / width - 1
+        y0 = (2 * row.to(xy.dtype) + 1) / height - 1
+    return RowChunks(face, base, x0, y0, chunk, pitch)

@@ -120,26 +120,31 @@ def rasterize(
 
     corners = face_corners(verts, faces)  # (B, F, 3, 3)
     area2, keep = renderable_faces(corners, cull_backfaces)
-    flat_corners = corners.reshape(batch * num_faces, 3, 3)
+    flat_corners = corners.reshape(batch * num_faces, 9)
     flat_area2 = area2.reshape(-1)
 
     with torch.no_grad():
         cand = bbox_candidates(corners, keep, height, width)
-        fc = flat_corners.detach()[cand.face]
-        w0, w1, w2 = edge_functions(fc[..., :2], cand.x, cand.y)
-        sign = torch.sign(flat_area2.detach()[cand.face])
-        inside = (w0 * sign >= 0) & (w1 * sign >= 0) & (w2 * sign >= 0)
-        face, pixel = cand.face[inside], cand.pixel[inside]
-        _, depth = _barycentric_depth(
-            fc[inside], cand.x[inside], cand.y[inside], flat_area2.detach()[face]
+        flat_xy = flat_corners.detach().view(-1, 3, 3)[..., :2].reshape(-1, 6)
+        w0, w1, w2 = edge_functions(
+            flat_xy.index_select(0, cand.face).view(-1, 3, 2), cand.x, cand.y
         )
+        # inside (or on an edge): the three edge functions share the area's sign or are zero
+        sign = torch.sign(flat_area2.detach().index_select(0, cand.face))
+        smallest = torch.minimum(torch.minimum(w0 * sign, w1 * sign), w2 * sign)
+        inside = (smallest >= 0).nonzero().squeeze(1)
+        face, pixel = cand.face.index_select(0, inside), cand.pixel.index_select(0, inside)
+        x, y = cand.x.index_select(0, inside), cand.y.index_select(0, inside)
+        fc = flat_corners.detach().index_select(0, face).view(-1, 3, 3)
+        _, depth = _barycentric_depth(fc, x, y, flat_area2.detach().index_select(0, face))
         layer, kept = _nearest_layers(pixel, depth, face, num_pixels, k)
-        face, pixel, layer = face[kept], pixel[kept], layer[kept]
-        x, y = cand.x[inside][kept], cand.y[inside][kept]
+        kept = kept.nonzero().squeeze(1)
+        face, pixel, layer = (t.index_select(0, kept) for t in (face, pixel, layer))
+        x, y = x.index_select(0, kept), y.index_select(0, kept)
 
     # the kept pairs again, now with gradients to the vertices; the area is recomputed from the
     # kept corners, so no gradient passes through faces with a non-finite corner (0 * nan)
-    kept_corners = flat_corners[face]
+    kept_corners = flat_corners.index_select(0, face).view(-1, 3, 3)
     bary, z = _barycentric_depth(kept_corners, x, y, signed_area2(kept_corners))
 
     slot = pixel * k + layer

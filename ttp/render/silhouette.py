@@ -3,19 +3,23 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 
 from ._candidates import (
-    bbox_candidates,
+    RowChunks,
     check_mesh_batch,
     face_corners,
     image_hw,
     renderable_faces,
+    row_chunks,
 )
 
 __all__ = ["soft_silhouette"]
+
+#: pixels per row chunk: longer chunks mean fewer per-chunk terms but more padding
+_CHUNK = 8
 
 
 def soft_silhouette(
@@ -104,109 +108,150 @@ def soft_silhouette(
 
     corners = face_corners(verts, faces)
     area2, keep = renderable_faces(corners, cull_backfaces)
+    chunks = row_chunks(corners, keep, height, width, math.sqrt(radius2), _CHUNK)
     flat_xy = corners[..., :2].reshape(batch * num_faces, 6)
-    flat_area2 = area2.reshape(-1)
-
-    cand = bbox_candidates(corners, keep, height, width, margin=math.sqrt(radius2))
-    sign = torch.sign(flat_area2.detach())[cand.face]
-    delta = _SignedSquaredDistance.apply(flat_xy.index_select(0, cand.face), cand.x, cand.y, sign)[
-        0
-    ]
-    near = delta.detach() < radius2
-    log_uncovered = verts.new_zeros(batch * height * width).index_add(
-        0, cand.pixel[near], F.softplus(-delta[near] / sigma)
+    sign = torch.sign(area2.detach()).reshape(-1)
+    log_uncovered = _SoftCoverage.apply(
+        flat_xy, sign, chunks, 2 / width, sigma, radius2, batch * height
     )
-    return (-torch.expm1(-log_uncovered)).reshape(batch, height, width)
+    log_uncovered = log_uncovered.view(batch, height, chunks.pitch)[..., :width]
+    return -torch.expm1(-log_uncovered)
 
 
-def _segment(ux, uy, vx, vy):
-    """Nearest point of segment ``u -> v`` to the origin: ``(t, gx, gy, |g|^2)``, g = u + t e."""
-    ex, ey = vx - ux, vy - uy
+class _Edges(NamedTuple):
+    """Per-chunk terms of the three edges ``i -> i + 1`` of each chunk's face, each (3, C):
+    the edge's start relative to the chunk's first pixel centre (``rel_x``, ``rel_y``), the
+    edge (``ex``, ``ey``), the nearest point's parameter on the edge's line at pixel ``j``,
+    ``t0 + t1 j``, and the edge function, ``w0 + w1 j``, signed to be <= 0 inside."""
+
+    rel_x: torch.Tensor
+    rel_y: torch.Tensor
+    ex: torch.Tensor
+    ey: torch.Tensor
+    t0: torch.Tensor
+    t1: torch.Tensor
+    w0: torch.Tensor
+    w1: torch.Tensor
+
+
+def _edges(flat_xy: torch.Tensor, sign: torch.Tensor, chunks: RowChunks, step: float) -> _Edges:
+    xy = flat_xy.index_select(0, chunks.face).T.reshape(3, 2, -1)
+    rel_x = xy[:, 0] - chunks.x0
+    rel_y = xy[:, 1] - chunks.y0
+    end_x, end_y = rel_x.roll(-1, 0), rel_y.roll(-1, 0)
+    ex, ey = end_x - rel_x, end_y - rel_y
     length2 = ex * ex + ey * ey
-    degenerate = length2 == 0
-    safe = torch.where(degenerate, torch.ones_like(length2), length2)
-    t = (-(ux * ex + uy * ey) / safe).clamp(0, 1).masked_fill(degenerate, 0)
-    gx, gy = ux + t * ex, uy + t * ey
-    return t, gx, gy, gx * gx + gy * gy
+    # a kept face has no zero-length edge, but its square may underflow
+    inverse = torch.where(length2 > 0, 1 / length2, torch.zeros_like(length2))
+    t0 = -(rel_x * ex + rel_y * ey) * inverse
+    t1 = ex * inverse * step
+    face_sign = sign.index_select(0, chunks.face)
+    # (start - p) x (end - p) at p = first pixel + (step j, 0) is start x end - step j ey
+    w0 = -face_sign * (rel_x * end_y - rel_y * end_x)
+    w1 = face_sign * ey * step
+    return _Edges(rel_x, rel_y, ex, ey, t0, t1, w0, w1)
 
 
-def _signed_squared_distance(
-    corners: torch.Tensor, x: torch.Tensor, y: torch.Tensor, sign: torch.Tensor
-) -> tuple[torch.Tensor, ...]:
-    """Squared distance from ``(x, y)`` to the triangles ``corners (M, 6)`` (``ax, ay, bx, by,
-    cx, cy``), negative inside, with what its gradient needs: the nearest edge (0: a -> b,
-    1: b -> c, 2: c -> a), the parameter ``t`` of the nearest point on it, and the offset
-    ``(gx, gy)`` from the pixel to that point.
+def _nearest_on_edge(edges: _Edges, i: int, j: torch.Tensor, shift: torch.Tensor, out):
+    """Into ``out = (t, gx, gy, d2)``, each (chunk, C): the nearest point of edge ``i`` to
+    pixel ``j`` of each chunk, at parameter ``t``, its offset ``g`` from the pixel and the
+    squared distance ``d2`` (``d2`` may be None: not computed)."""
+    t, gx, gy, d2 = out
+    torch.addcmul(edges.t0[i], edges.t1[i], j, out=t).clamp_(0, 1)
+    torch.sub(edges.rel_x[i], shift, out=gx).addcmul_(t, edges.ex[i])
+    torch.addcmul(edges.rel_y[i], t, edges.ey[i], out=gy)
+    if d2 is not None:
+        torch.mul(gx, gx, out=d2).addcmul_(gy, gy)
 
-    Everything is on ``(M,)`` component tensors: stacking, rolling or reducing over small
-    trailing dimensions costs more than the arithmetic on these long, thin tensors.
+
+class _SoftCoverage(torch.autograd.Function):
+    r"""Per pixel, the summed ``softplus(-delta / sigma)`` of the faces within the cutoff
+    (``-log`` of the probability that no face covers it), with a hand-written backward.
+
+    ``delta`` is the signed squared distance (negative inside) from each chunk pixel to its
+    face, on (chunk, C) tensors with the per-face terms broadcast from (C,): the long
+    dimension innermost keeps the loops vectorised; comparisons and selections on long
+    tensors cost several times the arithmetic, so the nearest edge is a minimum, the inside
+    test a maximum of the edge functions and the sign a ``copysign``; and every (chunk, C)
+    temporary is a buffer reused across the three edges, since a fresh allocation of that size
+    costs more than the operation that fills it. With the nearest point
+    :math:`q = u + t (v - u)` on the nearest edge :math:`(u, v)` and :math:`g = q - p`,
+    :math:`d^2 = \|g\|^2` and, since :math:`t` is optimal (or clamped),
+    :math:`\partial d^2 / \partial u = 2 (1 - t) g` and
+    :math:`\partial d^2 / \partial v = 2 t g`; the backward recomputes the three edges rather
+    than keeping them. Differentiable once (the render losses need no more).
     """
-    ax, ay = corners[:, 0] - x, corners[:, 1] - y  # corners relative to the pixel
-    bx, by = corners[:, 2] - x, corners[:, 3] - y
-    cx, cy = corners[:, 4] - x, corners[:, 5] - y
-    t, gx, gy, d2 = _segment(ax, ay, bx, by)
-    edge = torch.zeros_like(x, dtype=torch.int8)
-    for index, (ux, uy, vx, vy) in ((1, (bx, by, cx, cy)), (2, (cx, cy, ax, ay))):
-        t_i, gx_i, gy_i, d2_i = _segment(ux, uy, vx, vy)
-        nearer = d2_i < d2
-        t, gx, gy = (
-            torch.where(nearer, t_i, t),
-            torch.where(nearer, gx_i, gx),
-            torch.where(nearer, gy_i, gy),
+
+    @staticmethod
+    def forward(ctx, flat_xy, sign, chunks, step, sigma, radius2, image_rows):
+        edges = _edges(flat_xy, sign, chunks, step)
+        width = chunks.width
+        j = torch.arange(width, dtype=flat_xy.dtype, device=flat_xy.device)[:, None]
+        shift = j * step
+        t, gx, gy, d2, w, delta, w_max = (
+            flat_xy.new_empty(width, chunks.face.numel()) for _ in range(7)
         )
-        d2 = torch.where(nearer, d2_i, d2)
-        edge = edge.masked_fill(nearer, index)
-    # edge functions b x c, c x a, a x b all share the area's sign inside (or are zero)
-    inside = (
-        ((bx * cy - by * cx) * sign >= 0)
-        & ((cx * ay - cy * ax) * sign >= 0)
-        & ((ax * by - ay * bx) * sign >= 0)
-    )
-    return torch.where(inside, -d2, d2), edge, t, gx, gy, inside
-
-
-class _SignedSquaredDistance(torch.autograd.Function):
-    r"""Signed squared point-triangle distance with a hand-written backward.
-
-    With the nearest point :math:`q = u + t (v - u)` on the nearest edge :math:`(u, v)` and
-    :math:`g = q - p`, :math:`d^2 = \|g\|^2` and, since :math:`t` is optimal (or clamped),
-    :math:`\partial d^2 / \partial u = 2 (1 - t) g`, :math:`\partial d^2 / \partial v = 2 t g`.
-    Autograd through the three candidate edges would record some forty long tensors per call;
-    this saves five. Differentiable once (the render losses need no more).
-    """
-
-    @staticmethod
-    def forward(corners, x, y, sign):
-        return _signed_squared_distance(corners, x, y, sign)
-
-    @staticmethod
-    def setup_context(ctx, inputs, output):
-        _, edge, t, gx, gy, inside = output
-        ctx.save_for_backward(edge, t, gx, gy, inside)
-        ctx.mark_non_differentiable(edge, t, gx, gy, inside)
+        for i in range(3):
+            _nearest_on_edge(edges, i, j, shift, (t, gx, gy, delta if i == 0 else d2))
+            torch.addcmul(edges.w0[i], edges.w1[i], j, out=w_max if i == 0 else w)
+            if i > 0:
+                torch.minimum(delta, d2, out=delta)
+                torch.maximum(w_max, w, out=w_max)
+        torch.copysign(delta, w_max, out=delta)  # negative inside
+        # 1 where the face counts (nearer than the cutoff), else 0
+        counted = torch.sub(radius2, delta, out=w).sign_().clamp_(min=0)
+        # softplus(z) = log(1 + e^z); beyond z = 80 every silhouette value is 1 in any dtype
+        exp_z = torch.mul(delta, -1 / sigma, out=t).clamp_(max=80).exp_()
+        terms = torch.log1p(exp_z, out=gx).mul_(counted)
+        pixel = chunks.base + j.long()
+        log_uncovered = flat_xy.new_zeros(image_rows * chunks.pitch)
+        log_uncovered.scatter_add_(0, pixel.reshape(-1), terms.reshape(-1))
+        if ctx.needs_input_grad[0]:
+            # d term / d delta = -counted sigmoid(z) / sigma, and the gradients 2 (1 - t) g
+            # and 2 t g of the squared distance take the sign of delta: their common factor
+            slope = exp_z.div_(torch.add(exp_z, 1, out=gy)).mul_(counted)
+            slope = torch.copysign(slope, delta, out=slope).mul_(-2 / sigma)
+            ctx.save_for_backward(delta, slope, *edges)
+            ctx.chunks, ctx.step, ctx.num_faces = chunks, step, flat_xy.shape[0]
+        return log_uncovered
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_delta, *unused):
-        edge, t, gx, gy, inside = ctx.saved_tensors
-        scale = 2 * torch.where(inside, -grad_delta, grad_delta)
-        gx, gy = gx * scale, gy * scale
-        zero = torch.zeros_like(gx)
-        start_x, start_y, end_x, end_y = (1 - t) * gx, (1 - t) * gy, t * gx, t * gy
-        e0, e1, e2 = edge == 0, edge == 1, edge == 2
-
-        def corner(as_start, as_end, start, end):
-            return torch.where(as_start, start, torch.where(as_end, end, zero))
-
-        grad = torch.stack(
-            (
-                corner(e0, e2, start_x, end_x),
-                corner(e0, e2, start_y, end_y),
-                corner(e1, e0, start_x, end_x),
-                corner(e1, e0, start_y, end_y),
-                corner(e2, e1, start_x, end_x),
-                corner(e2, e1, start_y, end_y),
-            ),
-            dim=1,
+    def backward(ctx, grad_log_uncovered, *unused):
+        delta, slope, *saved = ctx.saved_tensors
+        edges, chunks = _Edges(*saved), ctx.chunks
+        width = chunks.width
+        j = torch.arange(width, dtype=delta.dtype, device=delta.device)[:, None]
+        shift = j * ctx.step
+        pixel = (chunks.base + j.long()).reshape(-1)
+        scaled = grad_log_uncovered.index_select(0, pixel).view_as(delta).mul_(slope)
+        d2_min = delta.abs()
+        t, gx, gy, d2, nearest, taken, product = (torch.empty_like(delta) for _ in range(7))
+        start, end = [], []
+        for i in range(3):
+            _nearest_on_edge(edges, i, j, shift, (t, gx, gy, d2 if i < 2 else None))
+            # 1 where edge i is the nearest; the first of equals takes a tie (two edges
+            # meeting at their common corner), and edge 2 takes what the others left
+            if i < 2:
+                torch.sub(d2, d2_min, out=nearest).sign_().neg_().add_(1)
+            if i == 0:
+                taken.copy_(nearest)
+            elif i == 1:
+                nearest.mul_(torch.sub(1, taken, out=product))
+                taken.add_(nearest)
+            else:
+                torch.sub(1, taken, out=nearest)
+            h = nearest.mul_(scaled)
+            sum_x = torch.mul(h, gx, out=product).sum(0)
+            sum_y = torch.mul(h, gy, out=product).sum(0)
+            h.mul_(t)
+            end_x = torch.mul(h, gx, out=product).sum(0)
+            end_y = torch.mul(h, gy, out=product).sum(0)
+            start.append((sum_x - end_x, sum_y - end_y))
+            end.append((end_x, end_y))
+        # corner i starts edge i and ends edge i - 1
+        per_chunk = torch.stack(
+            [start[i][k] + end[i - 1][k] for i in range(3) for k in range(2)], dim=1
         )
-        return grad, None, None, None
+        grad = per_chunk.new_zeros(ctx.num_faces, 6).index_add_(0, chunks.face, per_chunk)
+        return grad, None, None, None, None, None, None, None
