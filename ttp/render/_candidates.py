@@ -211,27 +211,45 @@ class RowChunks(NamedTuple):
     pitch: int
 
 
+def _slice_terms(xy: torch.Tensor) -> torch.Tensor:
+    """``(8, F)``, per triangle ``xy (F, 3, 2)`` with its corners sorted by y into top, middle
+    and bottom: ``x_top, y_top, x_mid, y_mid, y_bottom`` and the slopes ``dx / dy`` of the
+    long edge (top to bottom) and of the two short ones (top to middle, middle to bottom;
+    0 for a horizontal one). The triangle's horizontal slice at height ``y`` then runs from
+    the long edge, ``x_top + s (y - y_top)``, to the short ones,
+    ``x_mid + s1 min(y - y_mid, 0) + s2 max(y - y_mid, 0)``."""
+    order = xy[..., 1].argsort(dim=1)
+    top, mid, bottom = xy.gather(1, order[..., None].expand(-1, -1, 2)).unbind(1)
+    (xt, yt), (xm, ym), (xb, yb) = top.unbind(-1), mid.unbind(-1), bottom.unbind(-1)
+
+    def slope(x0, y0, x1, y1):
+        dy = y1 - y0
+        return torch.where(dy > 0, (x1 - x0) / torch.where(dy > 0, dy, 1), 0)
+
+    return torch.stack(
+        (xt, yt, xm, ym, yb, slope(xt, yt, xb, yb), slope(xt, yt, xm, ym), slope(xm, ym, xb, yb))
+    )
+
+
 def _band_extent(
-    xy: torch.Tensor, y: torch.Tensor, margin: float
+    terms: torch.Tensor, y: torch.Tensor, margin: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """x extent of the triangles ``xy (R, 3, 2)`` within the bands ``[y - margin, y + margin]``
-    (``+inf, -inf`` where a triangle misses its band): the extremes of the polygon
-    triangle-and-band, whose corners are the triangle's corners in the band and the edges'
-    crossings of the band's two lines."""
-    big = torch.finfo(xy.dtype).max
-    lo, hi = (y - margin)[:, None], (y + margin)[:, None]
-    px, py = xy[..., 0], xy[..., 1]  # (R, 3)
-    in_band = (py >= lo) & (py <= hi)
-    xmin = torch.where(in_band, px, big).amin(1)
-    xmax = torch.where(in_band, px, -big).amax(1)
-    qx, qy = px.roll(-1, 1), py.roll(-1, 1)  # the edges' far ends
-    for line in (lo, hi):
-        t = (line - py) / (qy - py)  # inf or nan for an edge along the line: no crossing
-        crosses = (t >= 0) & (t <= 1)
-        x = px + t * (qx - px)
-        xmin = torch.minimum(xmin, torch.where(crosses, x, big).amin(1))
-        xmax = torch.maximum(xmax, torch.where(crosses, x, -big).amax(1))
-    return xmin, xmax
+    """x extent of the triangles with slice terms ``terms (8, R)`` (:func:`_slice_terms`)
+    within the bands ``[y - margin, y + margin]``: the extremes of their slices at the band's
+    ends (clamped to the triangle) and at the middle corner's height clamped into the band
+    (between them each side of the slice is linear)."""
+    xt, yt, xm, ym, yb, s_long, s1, s2 = terms
+    lo = torch.clamp(y - margin, yt, yb)
+    hi = torch.clamp(y + margin, yt, yb)
+    mid = torch.clamp(ym, lo, hi)
+    xs = []
+    for h in (lo, hi):
+        xs.append(torch.addcmul(xt, s_long, h - yt))
+    for h in (lo, hi, mid):
+        offset = h - ym
+        xs.append(torch.addcmul(xm, s2, offset.clamp(min=0)).addcmul_(s1, offset.clamp_(max=0)))
+    xs = torch.stack(xs)
+    return xs.amin(0), xs.amax(0)
 
 
 def row_chunks(
@@ -269,7 +287,7 @@ def row_chunks(
         first_row = (torch.cumsum(num_rows, 0) - num_rows - y_lo).index_select(0, face)
         row = torch.arange(face.numel(), device=device) - first_row
         y = (2 * row.to(xy.dtype) + 1) / height - 1
-        xmin, xmax = _band_extent(xy.view(-1, 6).index_select(0, face).view(-1, 3, 2), y, grow)
+        xmin, xmax = _band_extent(_slice_terms(xy).index_select(1, face), y, grow)
         x_lo, x_hi = _pixel_range(xmin - grow, xmax + grow, width)
         num_chunks = (x_hi - x_lo + chunk).clamp(min=0) // chunk
         row_of = torch.repeat_interleave(torch.arange(face.numel(), device=device), num_chunks)

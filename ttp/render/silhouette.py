@@ -135,21 +135,28 @@ class _Edges(NamedTuple):
 
 
 def _edges(flat_xy: torch.Tensor, sign: torch.Tensor, chunks: RowChunks, step: float) -> _Edges:
-    xy = flat_xy.index_select(0, chunks.face).T.reshape(3, 2, -1)
-    rel_x = xy[:, 0] - chunks.x0
-    rel_y = xy[:, 1] - chunks.y0
-    end_x, end_y = rel_x.roll(-1, 0), rel_y.roll(-1, 0)
-    ex, ey = end_x - rel_x, end_y - rel_y
+    # Per face (far fewer than chunks): the terms that do not depend on where a chunk starts,
+    # and the coefficients of those that do, which are affine in the chunk's first pixel p0:
+    # t0 = -((u - p0) . e) / |e|^2 and (u - p0) x (v - p0) = u x v + p0_y e_x - p0_x e_y.
+    ux, uy = flat_xy.T.reshape(3, 2, -1).unbind(1)  # (3, BF) each
+    ex, ey = ux.roll(-1, 0) - ux, uy.roll(-1, 0) - uy
     length2 = ex * ex + ey * ey
     # a kept face has no zero-length edge, but its square may underflow
     inverse = torch.where(length2 > 0, 1 / length2, torch.zeros_like(length2))
-    t0 = -(rel_x * ex + rel_y * ey) * inverse
-    t1 = ex * inverse * step
-    face_sign = sign.index_select(0, chunks.face)
-    # (start - p) x (end - p) at p = first pixel + (step j, 0) is start x end - step j ey
-    w0 = -face_sign * (rel_x * end_y - rel_y * end_x)
-    w1 = face_sign * ey * step
-    return _Edges(rel_x, rel_y, ex, ey, t0, t1, w0, w1)
+    ax, ay = ex * inverse, ey * inverse
+    signed_ex, signed_ey = sign * ex, sign * ey
+    cross = ux * (uy + ey) - uy * (ux + ex)  # u x v
+    table = torch.cat(
+        (ux, uy, ex, ey, ax * step, -(ux * ax + uy * ay), ax, ay, -sign * cross,
+         signed_ex, signed_ey * step, signed_ey)
+    )  # fmt: skip
+    (ux, uy, ex, ey, t1, t0, ax, ay, w0, signed_ex, w1, signed_ey) = (
+        table.index_select(1, chunks.face).view(12, 3, -1).unbind(0)
+    )
+    x0, y0 = chunks.x0, chunks.y0
+    t0 = t0.addcmul_(ax, x0).addcmul_(ay, y0)
+    w0 = w0.addcmul_(signed_ex, y0, value=-1).addcmul_(signed_ey, x0)
+    return _Edges(ux - x0, uy - y0, ex, ey, t0, t1, w0, w1)
 
 
 def _nearest_on_edge(edges: _Edges, i: int, j: torch.Tensor, shift: torch.Tensor, out):
