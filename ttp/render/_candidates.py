@@ -72,8 +72,7 @@ def cross2(ax: torch.Tensor, ay: torch.Tensor, bx: torch.Tensor, by: torch.Tenso
 
 def face_corners(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """``(B, F, 3, 3)`` corner coordinates ``[b, f, corner, xyz]``."""
-    # index_select (its backward an index_add) is several times faster than verts[:, faces]
-    return verts.index_select(1, faces.reshape(-1)).view(*verts.shape[:1], *faces.shape, 3)
+    return verts[:, faces]
 
 
 def signed_area2(corners: torch.Tensor) -> torch.Tensor:
