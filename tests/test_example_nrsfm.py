@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -17,6 +18,18 @@ SCRIPT = ROOT / "examples" / "nrsfm.py"
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
     command = [sys.executable, str(SCRIPT), "--no-progress", "--threads", "1", *args]
     return subprocess.run(command, capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+
+def _main_in_process(monkeypatch, *args: str) -> object:
+    """The example's ``main()`` in this process, for the errors it reports before any work
+    (a subprocess costs two seconds of imports); returns the ``SystemExit`` code."""
+    spec = importlib.util.spec_from_file_location("nrsfm_example", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(sys, "argv", [str(SCRIPT), "--no-progress", *args])
+    with pytest.raises(SystemExit) as stopped:
+        module.main()
+    return stopped.value.code
 
 
 def _check_outputs(path: Path, frames: int, points: int, k: int) -> dict[str, np.ndarray]:
@@ -75,7 +88,7 @@ def test_real_sequence_parses(tmp_path: Path, shared_data: Path) -> None:
     assert float(out["e3d_camera"]) > 0
 
 
-def test_npz_input_and_bad_input(tmp_path: Path) -> None:
+def test_npz_input_and_bad_input(tmp_path: Path, monkeypatch, capsys) -> None:
     rng = np.random.default_rng(0)
     shape = rng.standard_normal((8, 3))
     frames = 10
@@ -93,21 +106,32 @@ def test_npz_input_and_bad_input(tmp_path: Path) -> None:
     assert "1 missing" in result.stdout and "e3D" not in result.stdout
     _check_outputs(out_path, frames, 8, 0)
     (tmp_path / "bad.txt").write_text("W")
-    bad = _run(str(tmp_path / "bad.txt"))
-    assert bad.returncode != 0 and ".mat, .npz, .npy" in bad.stderr
-    # corrupt or truncated inputs: one line naming the file, no traceback
+    code = _main_in_process(monkeypatch, str(tmp_path / "bad.txt"))
+    assert ".mat, .npz, .npy" in str(code)
+    # corrupt or truncated inputs: one line naming the file, no traceback (a SystemExit with
+    # a message; one of them through a real process, for what its stderr shows)
     (tmp_path / "garbage.npz").write_bytes(b"not a zip")
     (tmp_path / "truncated.npz").write_bytes((tmp_path / "tracks.npz").read_bytes()[:200])
     (tmp_path / "garbage.mat").write_bytes(b"MATLAB 5.0 MAT-file garbage")
-    for name in ("garbage.npz", "truncated.npz", "garbage.mat"):
-        bad = _run(str(tmp_path / name))
-        assert bad.returncode != 0 and name in bad.stderr, bad.stderr
-        assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
-    bad = _run(str(tmp_path / "tracks.npz"), "--gif", str(tmp_path / "frames.png"))
-    assert bad.returncode != 0 and "--gif: expected a FILE.gif" in bad.stderr
-    for option, value, least in (("--threads", "0", 1), ("--frames", "1", 2), ("--points", "3", 4)):
-        bad = _run(option, value)
-        assert bad.returncode != 0 and f"{option}: expected an int >= {least}" in bad.stderr
+    bad = _run(str(tmp_path / "garbage.npz"))
+    assert bad.returncode != 0 and "garbage.npz" in bad.stderr, bad.stderr
+    assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    for name in ("truncated.npz", "garbage.mat"):
+        code = _main_in_process(monkeypatch, str(tmp_path / name))
+        assert isinstance(code, str) and name in code and "\n" not in code.strip(), code
+    # option errors: argparse's usage and one message, exit status 2
+    arguments = [("--gif", str(tmp_path / "frames.png"), "--gif: expected a FILE.gif")]
+    arguments += [
+        (option, value, f"{option}: expected an int >= {least}")
+        for option, value, least in (
+            ("--threads", "0", 1),
+            ("--frames", "1", 2),
+            ("--points", "3", 4),
+        )
+    ]
+    for option, value, message in arguments:
+        assert _main_in_process(monkeypatch, str(tmp_path / "tracks.npz"), option, value) == 2
+        assert message in capsys.readouterr().err
 
 
 def test_out_writes_exactly_the_path_it_prints(tmp_path: Path) -> None:
