@@ -146,14 +146,15 @@ def bbox_candidates(
         count = torch.where(keep, nx * ny, torch.zeros_like(nx)).reshape(-1)
         total = int(count.sum())
         face = torch.repeat_interleave(torch.arange(batch * num_faces, device=xy.device), count)
-        # per face: the first pair's index, the box's width and its corner, gathered at once
-        per_face = torch.stack(
-            (torch.cumsum(count, 0) - count, nx.reshape(-1), x0.reshape(-1), y0.reshape(-1)), 1
-        ).index_select(0, face)
-        offset = torch.arange(total, device=xy.device) - per_face[:, 0]
-        row_len = per_face[:, 1]
-        col = per_face[:, 2] + offset % row_len
-        row = per_face[:, 3] + offset // row_len
+        # per face: the first pair's index, the box's width and its corner (one 1-D gather
+        # each: index_select of a 2-D int64 table is several times slower)
+        start, row_len, col, row = (
+            t.reshape(-1).index_select(0, face)
+            for t in (torch.cumsum(count, 0) - count, nx, x0, y0)
+        )
+        offset = torch.arange(total, device=xy.device) - start
+        col = col + offset % row_len
+        row = row + offset // row_len
         batch_idx = face // num_faces
         pixel = (batch_idx * height + row) * width + col
         x = (2 * col.to(xy.dtype) + 1) / width - 1
@@ -292,9 +293,10 @@ def row_chunks(
         row_of = torch.repeat_interleave(torch.arange(face.numel(), device=device), num_chunks)
         first_chunk = torch.cumsum(num_chunks, 0) - num_chunks
         # per row: its face, row, and its first chunk's first column as if it were chunk 0
-        per_row = torch.stack((face, row, x_lo - chunk * first_chunk), 1).index_select(0, row_of)
-        face, row = per_row[:, 0], per_row[:, 1]
-        col = per_row[:, 2] + chunk * torch.arange(row_of.numel(), device=device)
+        face, row, col = (
+            t.index_select(0, row_of) for t in (face, row, x_lo - chunk * first_chunk)
+        )
+        col = col + chunk * torch.arange(row_of.numel(), device=device)
         pitch = width + chunk
         base = ((face // num_faces) * height + row) * pitch + col
         x0 = (2 * col.to(xy.dtype) + 1) / width - 1

@@ -175,11 +175,13 @@ def _nearest_layers(
         # one layer: a depth minimum then a face minimum among the ties, no sort needed
         best = torch.full((num_pixels,), float("inf"), dtype=depth.dtype, device=depth.device)
         best = best.scatter_reduce(0, pixel, depth, reduce="amin")
-        tie = depth == best[pixel]
+        tie = (depth == best.index_select(0, pixel)).nonzero().squeeze(1)
+        tie_pixel, tie_face = pixel.index_select(0, tie), face.index_select(0, tie)
         big = torch.iinfo(torch.int64).max
         first = torch.full((num_pixels,), big, dtype=torch.int64, device=face.device)
-        first = first.scatter_reduce(0, pixel[tie], face[tie], reduce="amin")
-        kept = tie & (face == first[pixel])
+        first = first.scatter_reduce(0, tie_pixel, tie_face, reduce="amin")
+        kept = torch.zeros_like(pixel, dtype=torch.bool)
+        kept[tie] = tie_face == first.index_select(0, tie_pixel)
         return torch.zeros_like(pixel), kept
     # pairs are generated in face order; two stable sorts give (pixel, depth, face) order
     order = torch.sort(depth, stable=True).indices
