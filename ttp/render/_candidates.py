@@ -145,20 +145,25 @@ def bbox_candidates(
         ny = (y1 - y0 + 1).clamp(min=0)
         count = torch.where(keep, nx * ny, torch.zeros_like(nx)).reshape(-1)
         total = int(count.sum())
-        face = torch.repeat_interleave(torch.arange(batch * num_faces, device=xy.device), count)
-        # per face: the first pair's index, the box's width and its corner (one 1-D gather
-        # each: index_select of a 2-D int64 table is several times slower)
-        start, row_len, col, row = (
-            t.reshape(-1).index_select(0, face)
-            for t in (torch.cumsum(count, 0) - count, nx, x0, y0)
+        device = xy.device
+        face = torch.repeat_interleave(
+            torch.arange(batch * num_faces, device=device), count, output_size=total
         )
-        offset = torch.arange(total, device=xy.device) - start
-        col = col + offset % row_len
-        row = row + offset // row_len
-        batch_idx = face // num_faces
-        pixel = (batch_idx * height + row) * width + col
-        x = (2 * col.to(xy.dtype) + 1) / width - 1
-        y = (2 * row.to(xy.dtype) + 1) / height - 1
+        # per face, gathered per pair (one 1-D gather each: index_select of a 2-D int64 table
+        # is several times slower): the first pair's index, the box's width, its corner and
+        # that corner's flat pixel
+        corner_pixel = (torch.arange(batch, device=device)[:, None] * height + y0) * width + x0
+        start, row_len, col, row, pixel = (
+            t.reshape(-1).index_select(0, face)
+            for t in (torch.cumsum(count, 0) - count, nx, x0, y0, corner_pixel)
+        )
+        offset = torch.arange(total, device=device).sub_(start)
+        down = offset // row_len
+        across = offset.sub_(down * row_len)
+        pixel = pixel.add_(down * width).add_(across)
+        # the centres as pixel_centres computes them (bit for bit: edge ties are exact)
+        x = pixel_centres(width, xy).index_select(0, col.add_(across))
+        y = pixel_centres(height, xy).index_select(0, row.add_(down))
     return Candidates(face, pixel, x, y)
 
 
