@@ -257,6 +257,68 @@ def _band_extent(
     return xs.amin(0), xs.amax(0)
 
 
+def _face_rows(
+    corners: torch.Tensor, keep: torch.Tensor, height: int, width: int, margin: float
+) -> tuple[torch.Tensor, ...]:
+    """Per image row near each kept face, in face order: ``(face, row, x_lo, x_hi)``, the face
+    (flattened ``B * F``), the row and the first and last column of the pixel centres within
+    ``margin`` of the face in that row (the face's x extent within ``margin`` of the row, a
+    superset of those pixels by a sliver of slack; ``x_lo > x_hi`` for none)."""
+    batch, num_faces = corners.shape[:2]
+    device = corners.device
+    xy = corners[..., :2].detach().reshape(batch * num_faces, 6).contiguous().view(-1, 3, 2)
+    # rounding in the extents must never drop a pixel at the margin: a slack of a few units
+    # in the last place of the largest coordinate
+    kept = keep.reshape(-1)
+    largest = float(torch.where(kept[:, None, None], xy.abs(), 0).amax()) if kept.any() else 0
+    grow = margin + 16 * torch.finfo(xy.dtype).eps * (1 + margin + largest)
+    y_lo, y_hi = _pixel_range(xy[..., 1].amin(1) - grow, xy[..., 1].amax(1) + grow, height)
+    num_rows = torch.where(kept, (y_hi - y_lo + 1).clamp(min=0), 0)
+    face = torch.repeat_interleave(torch.arange(batch * num_faces, device=device), num_rows)
+    first_row = (torch.cumsum(num_rows, 0) - num_rows - y_lo).index_select(0, face)
+    row = torch.arange(face.numel(), device=device) - first_row
+    y = (2 * row.to(xy.dtype) + 1) / height - 1
+    xmin, xmax = _band_extent(_slice_terms(xy).index_select(1, face), y, grow)
+    x_lo, x_hi = _pixel_range(xmin - grow, xmax + grow, width)
+    return face, row, x_lo, x_hi
+
+
+def row_candidates(
+    corners: torch.Tensor, keep: torch.Tensor, height: int, width: int
+) -> Candidates:
+    """Every (face, pixel) pair with the pixel centre in the face's x extent on the pixel's row
+    (a superset of the centres inside the face: about half the pairs of
+    :func:`bbox_candidates` for a triangle), in face order.
+
+    Args:
+        corners: (B, F, 3, 3) face corners (read without gradients).
+        keep: (B, F) bool, the faces to consider.
+        height, width: image size.
+    """
+    with torch.no_grad():
+        num_faces = corners.shape[1]
+        device = corners.device
+        face, row, x_lo, x_hi = _face_rows(corners, keep, height, width, 0.0)
+        run = (x_hi - x_lo + 1).clamp(min=0)
+        total = int(run.sum())
+        row_of = torch.repeat_interleave(
+            torch.arange(face.numel(), device=device), run, output_size=total
+        )
+        # per row, gathered per pair (1-D gathers): its face, its image row and the column of
+        # its first pair as if the pair's index were its offset
+        image_row = face // num_faces * height + row
+        face, image_row, col = (
+            t.index_select(0, row_of)
+            for t in (face, image_row, x_lo - (torch.cumsum(run, 0) - run))
+        )
+        col = col.add_(torch.arange(total, device=device))
+        pixel = image_row * width + col
+        # the centres as pixel_centres computes them (bit for bit: edge ties are exact)
+        x = pixel_centres(width, corners).index_select(0, col)
+        y = pixel_centres(height, corners).index_select(0, image_row % height)
+    return Candidates(face, pixel, x, y)
+
+
 def row_chunks(
     corners: torch.Tensor,
     keep: torch.Tensor,
@@ -281,19 +343,9 @@ def row_chunks(
         chunk: pixels per chunk.
     """
     with torch.no_grad():
-        batch, num_faces = corners.shape[:2]
+        num_faces = corners.shape[1]
         device = corners.device
-        xy = corners[..., :2].detach().reshape(batch * num_faces, 6).contiguous().view(-1, 3, 2)
-        # a sliver of slack so that rounding in the extents never drops a pixel at the margin
-        grow = margin + 1e-6 * (1 + margin)
-        y_lo, y_hi = _pixel_range(xy[..., 1].amin(1) - grow, xy[..., 1].amax(1) + grow, height)
-        num_rows = torch.where(keep.reshape(-1), (y_hi - y_lo + 1).clamp(min=0), 0)
-        face = torch.repeat_interleave(torch.arange(batch * num_faces, device=device), num_rows)
-        first_row = (torch.cumsum(num_rows, 0) - num_rows - y_lo).index_select(0, face)
-        row = torch.arange(face.numel(), device=device) - first_row
-        y = (2 * row.to(xy.dtype) + 1) / height - 1
-        xmin, xmax = _band_extent(_slice_terms(xy).index_select(1, face), y, grow)
-        x_lo, x_hi = _pixel_range(xmin - grow, xmax + grow, width)
+        face, row, x_lo, x_hi = _face_rows(corners, keep, height, width, margin)
         num_chunks = (x_hi - x_lo + chunk).clamp(min=0) // chunk
         row_of = torch.repeat_interleave(torch.arange(face.numel(), device=device), num_chunks)
         first_chunk = torch.cumsum(num_chunks, 0) - num_chunks
@@ -304,6 +356,6 @@ def row_chunks(
         col = col + chunk * torch.arange(row_of.numel(), device=device)
         pitch = width + chunk
         base = ((face // num_faces) * height + row) * pitch + col
-        x0 = (2 * col.to(xy.dtype) + 1) / width - 1
-        y0 = (2 * row.to(xy.dtype) + 1) / height - 1
+        x0 = (2 * col.to(corners.dtype) + 1) / width - 1
+        y0 = (2 * row.to(corners.dtype) + 1) / height - 1
     return RowChunks(face, base, x0, y0, chunk, pitch)

@@ -7,12 +7,12 @@ from dataclasses import dataclass
 import torch
 
 from ._candidates import (
-    bbox_candidates,
     check_mesh_batch,
     edge_functions,
     face_corners,
     image_hw,
     renderable_faces,
+    row_candidates,
     signed_area2,
 )
 
@@ -124,7 +124,7 @@ def rasterize(
     flat_area2 = area2.reshape(-1)
 
     with torch.no_grad():
-        cand = bbox_candidates(corners, keep, height, width)
+        cand = row_candidates(corners, keep, height, width)
         flat_xy = flat_corners.detach().view(-1, 3, 3)[..., :2].reshape(-1, 6)
         w0, w1, w2 = edge_functions(
             flat_xy.index_select(0, cand.face).view(-1, 3, 2), cand.x, cand.y
