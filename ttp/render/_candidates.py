@@ -1,16 +1,20 @@
 """What every render entry shares: argument checks, the pixel grid, and (face, pixel) candidates.
 
-The fast path never forms the dense ``H x W x F`` product. Each face lists the pixels whose
-centres fall in its screen-space bounding box (grown by a margin for soft coverage), and only
-those pairs are tested. The number of pairs is the summed bounding-box area, which grows with the
-pixels the mesh covers, not with the image size times the face count. The pairs are generated
-with ``repeat_interleave`` in one pass, so there is no Python loop over faces or pixels: it is
-the limit of tile binning with one-pixel tiles, and needs no tile size to tune.
+The fast path never forms the dense ``H x W x F`` product: each face lists only the pixels near
+it, all faces at once with ``repeat_interleave``, so there is no Python loop over faces or
+pixels and the work grows with the pixels the mesh covers, not with the image size times the
+face count.
 
-:func:`row_chunks` lists the same pixels as runs along image rows, cut into chunks of a fixed
-width, for kernels whose per-pixel terms are affine along a row (the soft silhouette's): each
-chunk is one column of ``(chunk, C)`` tensors, so the per-face terms broadcast instead of
-being gathered per pixel.
+- :func:`bbox_candidates`: the pixels whose centres (or squares) fall in the face's bounding
+  box, grown by a margin: the limit of tile binning with one-pixel tiles (the visibility
+  test's pairs).
+- :func:`row_candidates`: per image row, the centres within the face's x extent on that row
+  (from the triangle's horizontal slice in closed form): barely more pairs than covered pixels
+  (the rasteriser's).
+- :func:`row_chunks`: the same runs, grown by a margin, cut into chunks of a fixed width, for
+  kernels whose per-pixel terms are affine along a row (the soft silhouette's): each chunk is
+  one column of ``(chunk, C)`` tensors, so the per-face terms broadcast instead of being
+  gathered per pixel.
 """
 
 from __future__ import annotations
