@@ -38,7 +38,7 @@ def vertex_visibility(
     faces around the vertex are left out because they only touch the line of sight at the
     vertex. Vertices projecting outside the image are not visible.
 
-    The test reuses the rasteriser's binning: each face lists the pixel squares its bounding
+    The test bins by pixels like the rasteriser: each face lists the pixel squares its bounding
     box meets, each pixel the vertices inside it, and only those (face, vertex) pairs are
     tested, so ``image_size`` sets the bins (and the image bounds), not the accuracy.
 
