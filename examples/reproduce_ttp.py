@@ -601,7 +601,8 @@ def results_markdown(report: dict) -> str:
     lines += [f"Mode `{config['mode']}`, seed {config['seed']}; {config['summary']}.", ""]
     lines += metric_table("Table 1: TTP against the CMR baseline", ["method", "keypoints"], table1)
     lines += [
-        "Mask IoU and PCK are the CUB/CMR protocols; rotation error (degrees, mean and "
+        "Mask IoU and PCK are the CUB/CMR protocols (the silhouette at TTP's evaluation "
+        "sharpness, sigma 1e-4 in squared NDC units); rotation error (degrees, mean and "
         "median) and vertex error (after similarity alignment, in units of the template's "
         "RMS radius) use the ground truth the paper could not measure. Higher is better for "
         "the first three, lower for the last three. The last two rows are diagnostics, "

@@ -127,6 +127,7 @@ PUBLIC = {
         "multiplex_keypoints",
         "EquivarianceWarps",
         "LossWeights",
+        "EVAL_SIGMA",
         "METRICS",
         "MeshReconstructor",
         "Reconstruction",

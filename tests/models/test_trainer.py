@@ -19,17 +19,19 @@ from model_builders import keypoint_matrix, tiny_dataset, tiny_model
 from ttp._io import atomic_save
 from ttp.data import flip_keypoints
 from ttp.losses import random_affine_matrices
-from ttp.metrics import aligned_vertex_error, rotation_error
+from ttp.metrics import aligned_vertex_error, mask_iou, rotation_error
 from ttp.models._runtime import rng_state, seed_everything, set_rng_state
-from ttp.models.evaluation import METRICS, evaluate, per_image_metrics, summarize
+from ttp.models.evaluation import EVAL_SIGMA, METRICS, evaluate, per_image_metrics, summarize
 from ttp.models.objective import (
     TERMS,
     EquivarianceWarps,
     LossWeights,
     TrainingObjective,
 )
+from ttp.models.reconstruction import silhouette_sigma
 from ttp.models.train_config import TrainConfig
 from ttp.models.trainer import Trainer
+from ttp.render import soft_silhouette
 from ttp.solvers import PoseDeformSolver
 
 KP_FLIP = torch.tensor([1, 0, 2, 4, 3])
@@ -421,6 +423,28 @@ def test_evaluate_metrics_against_the_metrics(data) -> None:
     assert result["vertex_error"] == pytest.approx(float(expected_v), rel=1e-4)
     assert 0 <= result["mask_iou"] <= 1 and 0 <= result["pck_0.1"] <= result["pck_0.15"] <= 1
     assert model.training is False
+
+
+def test_evaluate_mask_iou_uses_ttps_evaluation_sharpness(data) -> None:
+    model = tiny_model("ttp").eval()
+    batch = data.batch(list(range(8)))
+    with torch.no_grad():
+        out = model(batch["image"])
+    size = batch["image"].shape[-1]
+
+    def iou(sigma: float) -> float:
+        return float(
+            mask_iou(soft_silhouette(out.verts_ndc, model.faces, size, sigma), batch["mask"])
+        )
+
+    assert EVAL_SIGMA == 1e-4  # TTP's benchmark/evaluate.py: BlendParams(sigma=1e-4)
+    assert evaluate(model, data)["mask_iou"] == pytest.approx(iou(EVAL_SIGMA), rel=1e-5)
+    training = evaluate(model, data, sigma=None)["mask_iou"]
+    assert training == pytest.approx(iou(silhouette_sigma(size)), rel=1e-5)
+    assert evaluate(model, data, sigma=3e-3)["mask_iou"] == pytest.approx(iou(3e-3), rel=1e-5)
+    for bad in (0.0, -1e-4, math.nan, math.inf, True, "1e-4"):
+        with pytest.raises(ValueError, match="sigma: expected a positive finite number"):
+            evaluate(model, data, sigma=bad)
 
 
 def test_evaluate_solver_swap_and_missing_ground_truth(data) -> None:

@@ -31,7 +31,14 @@ from ttp._io import (
 
 from .cmr import CMRBaseline
 from .encoder import ResNet18Encoder
-from .evaluation import METRICS, evaluate, per_image_metrics, shape_error_sources, summarize
+from .evaluation import (
+    EVAL_SIGMA,
+    METRICS,
+    evaluate,
+    per_image_metrics,
+    shape_error_sources,
+    summarize,
+)
 from .heads import SoftArgmaxPointHead
 from .multiplex import CameraMultiplex, MultiplexFit, multiplex_keypoints
 from .objective import TERMS, EquivarianceWarps, LossWeights, TrainingObjective, TrainingStep
@@ -48,6 +55,7 @@ from .trainer import Trainer, TrainResult, seed_everything
 from .ttp_model import TTP
 
 __all__ = [
+    "EVAL_SIGMA",
     "METRICS",
     "TERMS",
     "TTP",

@@ -3,8 +3,12 @@ r"""Evaluation of a reconstructor on a test split, with the field's protocols.
 :func:`evaluate` returns, for a :class:`~ttp.models.TTP` or :class:`~ttp.models.CMRBaseline`
 and a dataset with ground truth (``ttp.data.SyntheticCategory``):
 
-- ``"mask_iou"``: the CUB protocol of CMR and TTP, :func:`~ttp.metrics.mask_iou` of the
-  unthresholded soft silhouette (at the image size) and the mask, averaged over the images;
+- ``"mask_iou"``: the CUB protocol of TTP, :func:`~ttp.metrics.mask_iou` of the
+  unthresholded soft silhouette and the mask, averaged over the images. The silhouette is
+  rendered at the mask's size with TTP's evaluation sharpness, :data:`EVAL_SIGMA` (its
+  ``benchmark/evaluate.py`` renders with PyTorch3D's ``SoftSilhouetteShader`` and
+  ``BlendParams(sigma=1e-4)``): a sharpness in squared NDC units, so the soft edge is the
+  same fraction of the image at every resolution;
 - ``"pck_0.1"``, ``"pck_0.15"``: CMR's keypoint PCK (:func:`~ttp.metrics.keypoint_pck`) of
   the projected template keypoints (``keypoint_matrix @ projected``), each error divided by
   ``max(bbox width, bbox height)``, macro-averaged over the keypoints of the whole split;
@@ -22,6 +26,8 @@ behind them (for histograms), :func:`summarize` turns those into the metrics.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ttp.geometry.validation import check_tensor
@@ -30,7 +36,21 @@ from ttp.metrics import aligned_vertex_error, keypoint_pck, mask_iou, rotation_e
 from ._runtime import load_samples, mask_pixel_extent
 from .reconstruction import MeshReconstructor
 
-__all__ = ["METRICS", "evaluate", "per_image_metrics", "shape_error_sources", "summarize"]
+__all__ = [
+    "EVAL_SIGMA",
+    "METRICS",
+    "evaluate",
+    "per_image_metrics",
+    "shape_error_sources",
+    "summarize",
+]
+
+#: the soft silhouette's sharpness in the mask IoU protocol (squared NDC units): TTP's
+#: evaluation, ``BlendParams(sigma=1e-4)``. The training renders'
+#: :func:`~ttp.models.silhouette_sigma`
+#: (0.4 squared pixels) equals it at 128 px and is four times softer at 64 px, which raises
+#: the IoU of an imperfect silhouette and lowers that of a perfect one.
+EVAL_SIGMA = 1e-4
 
 #: the metrics of :func:`evaluate`, in order
 METRICS = (
@@ -66,6 +86,7 @@ def evaluate(
     batch_size: int = 64,
     solver: torch.nn.Module | None = None,
     unit: float | None = None,
+    sigma: float | None = EVAL_SIGMA,
     device: torch.device | str | None = None,
 ) -> dict[str, float]:
     r"""The test metrics of a reconstructor (see the module docstring).
@@ -86,6 +107,9 @@ def evaluate(
             ablation.
         unit: the unit of the vertex error; None for the RMS radius of the model's initial
             template.
+        sigma: the sharpness of the silhouette of the mask IoU, squared NDC units;
+            :data:`EVAL_SIGMA` (TTP's protocol) by default, None for the training renders'
+            :func:`~ttp.models.silhouette_sigma` of the image size.
         device: where to run; None for the model's device.
 
     Returns:
@@ -115,6 +139,7 @@ def evaluate(
         batch_size=batch_size,
         solver=solver,
         unit=unit,
+        sigma=sigma,
         device=device,
     )
     return summarize(values)
@@ -129,12 +154,13 @@ def per_image_metrics(
     batch_size: int = 64,
     solver: torch.nn.Module | None = None,
     unit: float | None = None,
+    sigma: float | None = EVAL_SIGMA,
     device: torch.device | str | None = None,
 ) -> dict[str, torch.Tensor]:
     """The per-image values behind :func:`evaluate`, float64 on the CPU.
 
     Args:
-        model, dataset, keypoint_matrix, batch_size, solver, unit, device: as for
+        model, dataset, keypoint_matrix, batch_size, solver, unit, sigma, device: as for
             :func:`evaluate`.
 
     Returns:
@@ -149,6 +175,10 @@ def per_image_metrics(
         raise ValueError(f"batch_size: expected a positive int, got {batch_size!r}")
     if solver is not None and not hasattr(model, "solver"):
         raise ValueError(f"solver: {type(model).__name__} has no solver to replace")
+    if sigma is not None and (
+        isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not 0 < sigma < math.inf
+    ):
+        raise ValueError(f"sigma: expected a positive finite number or None, got {sigma!r}")
     device = model.template_init.device if device is None else torch.device(device)
     dtype = model.template_init.dtype
     if keypoint_matrix is not None:
@@ -177,7 +207,9 @@ def per_image_metrics(
             }
             image, mask = batch["image"], batch["mask"]
             recon = model(image)
-            renders = model.render(recon, size=image.shape[-1], texture=False, mirrored=False)
+            renders = model.render(
+                recon, size=image.shape[-1], sigma=sigma, texture=False, mirrored=False
+            )
             keep("mask_iou", mask_iou(renders.silhouette, mask, reduction="none"))
             if keypoint_matrix is not None and "keypoints" in batch:
                 keep("kp_pred", torch.einsum("pn,bnd->bpd", keypoint_matrix, recon.projected))
