@@ -437,7 +437,7 @@ def test_evaluate_mask_iou_uses_ttps_evaluation_sharpness(data) -> None:
             mask_iou(soft_silhouette(out.verts_ndc, model.faces, size, sigma), batch["mask"])
         )
 
-    assert EVAL_SIGMA == 1e-4  # TTP's benchmark/evaluate.py: BlendParams(sigma=1e-4)
+    assert EVAL_SIGMA == 1e-4  # TTP's nnutils/nmr.py: BlendParams(sigma=1e-4)
     assert evaluate(model, data)["mask_iou"] == pytest.approx(iou(EVAL_SIGMA), rel=1e-5)
     training = evaluate(model, data, sigma=None)["mask_iou"]
     assert training == pytest.approx(iou(silhouette_sigma(size)), rel=1e-5)

@@ -6,8 +6,8 @@ and a dataset with ground truth (``ttp.data.SyntheticCategory``):
 - ``"mask_iou"``: the CUB protocol of TTP, :func:`~ttp.metrics.mask_iou` of the
   unthresholded soft silhouette and the mask, averaged over the images. The silhouette is
   rendered at the mask's size with TTP's evaluation sharpness, :data:`EVAL_SIGMA` (its
-  ``benchmark/evaluate.py`` renders with PyTorch3D's ``SoftSilhouetteShader`` and
-  ``BlendParams(sigma=1e-4)``): a sharpness in squared NDC units, so the soft edge is the
+  ``benchmark/evaluate.py`` renders through ``nnutils/nmr.py``: PyTorch3D's
+  ``SoftSilhouetteShader`` with ``BlendParams(sigma=1e-4)``): a sharpness in squared NDC units, so the soft edge is the
   same fraction of the image at every resolution;
 - ``"pck_0.1"``, ``"pck_0.15"``: CMR's keypoint PCK (:func:`~ttp.metrics.keypoint_pck`) of
   the projected template keypoints (``keypoint_matrix @ projected``), each error divided by
