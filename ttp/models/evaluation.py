@@ -7,8 +7,8 @@ and a dataset with ground truth (``ttp.data.SyntheticCategory``):
   unthresholded soft silhouette and the mask, averaged over the images. The silhouette is
   rendered at the mask's size with TTP's evaluation sharpness, :data:`EVAL_SIGMA` (its
   ``benchmark/evaluate.py`` renders through ``nnutils/nmr.py``: PyTorch3D's
-  ``SoftSilhouetteShader`` with ``BlendParams(sigma=1e-4)``): a sharpness in squared NDC units, so the soft edge is the
-  same fraction of the image at every resolution;
+  ``SoftSilhouetteShader`` with ``BlendParams(sigma=1e-4)``), a sharpness in squared NDC
+  units, so the soft edge is the same fraction of the image at every resolution;
 - ``"pck_0.1"``, ``"pck_0.15"``: CMR's keypoint PCK (:func:`~ttp.metrics.keypoint_pck`) of
   the projected template keypoints (``keypoint_matrix @ projected``), each error divided by
   ``max(bbox width, bbox height)``, macro-averaged over the keypoints of the whole split;
@@ -47,9 +47,9 @@ __all__ = [
 
 #: the soft silhouette's sharpness in the mask IoU protocol (squared NDC units): TTP's
 #: evaluation, ``BlendParams(sigma=1e-4)``. The training renders'
-#: :func:`~ttp.models.silhouette_sigma`
-#: (0.4 squared pixels) equals it at 128 px and is four times softer at 64 px, which raises
-#: the IoU of an imperfect silhouette and lowers that of a perfect one.
+#: :func:`~ttp.models.silhouette_sigma` (0.4 squared pixels) equals it at 128 px and is four
+#: times softer at 64 px, which raises the IoU of an imperfect silhouette and lowers that of
+#: a perfect one.
 EVAL_SIGMA = 1e-4
 
 #: the metrics of :func:`evaluate`, in order
