@@ -125,7 +125,7 @@ PRESETS = {
         width=16,
         num_basis=8,
         basis_sizes=(0, 8),
-        render_size=32,
+        render_size=64,
         train_rounds=1,
     ),
     "medium": dict(
@@ -140,7 +140,7 @@ PRESETS = {
         width=16,
         num_basis=8,
         basis_sizes=(0, 4, 8),
-        render_size=32,
+        render_size=64,
         train_rounds=1,
     ),
     "full": dict(

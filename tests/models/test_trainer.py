@@ -77,6 +77,9 @@ def test_config_and_weights_validation() -> None:
         TrainConfig(rigid_steps=-1)
     with pytest.raises(ValueError, match="lr"):
         TrainConfig(lr=0.0)
+    for bad in (0.0, -1e-4, math.nan, math.inf, True, "1e-4"):
+        with pytest.raises(ValueError, match="sigma: expected a positive finite number"):
+            TrainConfig(sigma=bad)
     with pytest.raises(ValueError, match="batchnorm: expected one of 'local', 'sync', 'frozen'"):
         TrainConfig(batchnorm="none")
     with pytest.raises(TypeError, match="weights"):
@@ -91,7 +94,8 @@ def test_config_and_weights_validation() -> None:
 
 def test_quick_config_and_stage_weights() -> None:
     quick = TrainConfig.quick(keypoints=False, steps=10)
-    assert quick.steps == 10 and quick.batch_size == 16 and quick.render_size == 32
+    assert quick.steps == 10 and quick.batch_size == 16 and quick.render_size is None
+    assert quick.sigma == EVAL_SIGMA
     assert quick.weights.texture == 0 and quick.weights.keypoints == 0
     assert TrainConfig.quick().weights.keypoints == 5.0
     rigid = LossWeights(texture=0.0)
@@ -192,6 +196,25 @@ def test_objective_terms_match_the_losses(data) -> None:
         terms["chamfer_consistency"],
         chamfer_consistency_loss(out.points2d, field(batch["mask"])),
     )
+
+
+def test_trainer_renders_the_mask_term_at_the_configs_sigma(data) -> None:
+    from ttp.losses import mask_loss
+
+    only = {k: 0.0 for k in LossWeights().as_dict()}
+    weights = LossWeights(**{**only, "mask": 1.0})
+    batch = data.batch([0, 1])
+    for sigma in (None, 1e-4, 3e-3):
+        trainer = _trainer(data, _config(weights=weights, sigma=sigma))
+        trainer.objective.cull_backfaces = False
+        _, terms = trainer.objective(batch)
+        model = trainer.model
+        out = model(batch["image"])
+        sil = model.render(out, size=16, sigma=sigma, texture=False, mirrored=False).silhouette
+        torch.testing.assert_close(terms["mask"], mask_loss(sil, batch["mask"]))
+        if sigma is not None:  # not the default of the render size
+            default = model.render(out, size=16, texture=False, mirrored=False).silhouette
+            assert not torch.allclose(sil, default)
 
 
 def test_point_keypoint_and_camera_terms(data) -> None:

@@ -182,6 +182,7 @@ class Trainer:
             keypoint_matrix=keypoint_matrix,
             keypoint_flip=keypoint_flip,
             render_size=cfg.render_size,
+            sigma=cfg.sigma,
         ).to(self.device)
         shape_names = {"template", "basis"}
         shape = [p for n, p in self.model.named_parameters() if n in shape_names]
