@@ -3,7 +3,8 @@ r"""One training step of TTP in the quick reproduction's configuration, and wher
 The model and the data are those of ``examples/reproduce_ttp.py --quick``: synthetic birds at
 64 x 64 on the 162-vertex bird (subdivisions 2), a width-16 ResNet-18 encoder, the soft-argmax
 head, K = 8 modes, the alternation with four training rounds (the paper's) and with one (the
-quick reproduction's, ``TTP(training_solver=...)``), renders at 32 px, batches of 16 and
+quick reproduction's, ``TTP(training_solver=...)``), renders at 64 px (the image size) with
+the mask IoU's sharpness (``TrainConfig.quick``'s ``sigma``), batches of 16 and
 :meth:`TrainConfig.quick <ttp.models.TrainConfig.quick>`'s loss weights with keypoints, in
 the second (deformation) stage; float32, the machine's torch threads.
 
@@ -40,7 +41,7 @@ SMOKE = os.environ.get("TTP_BENCH_SMOKE", "0") not in ("", "0")
 WIDTH = 4 if SMOKE else 16
 MODES = 2 if SMOKE else 8
 BATCH = 2 if SMOKE else 16
-RENDER = 16 if SMOKE else 32
+RENDER = 16 if SMOKE else 64
 IMAGES = 4 if SMOKE else 64
 PROFILED_STEPS = 1 if SMOKE else 10
 
@@ -163,6 +164,7 @@ def test_train_step(benchmark, trainer: Trainer) -> None:
         width=WIDTH,
         num_modes=MODES,
         render_size=RENDER,
+        sigma=trainer.config.sigma,
         threads=torch.get_num_threads(),
     )
     for _ in range(0 if SMOKE else 3):  # warm-up: allocator, first-call caches

@@ -46,10 +46,10 @@ __all__ = [
 ]
 
 #: the soft silhouette's sharpness in the mask IoU protocol (squared NDC units): TTP's
-#: evaluation, ``BlendParams(sigma=1e-4)``. The training renders'
-#: :func:`~ttp.models.silhouette_sigma` (0.4 squared pixels) equals it at 128 px and is four
+#: evaluation, ``BlendParams(sigma=1e-4)``. The renders' default,
+#: :func:`~ttp.models.silhouette_sigma` (0.4 squared pixels), equals it at 128 px and is four
 #: times softer at 64 px, which raises the IoU of an imperfect silhouette and lowers that of
-#: a perfect one.
+#: a perfect one; :meth:`~ttp.models.TrainConfig.quick` trains at this sharpness.
 EVAL_SIGMA = 1e-4
 
 #: the metrics of :func:`evaluate`, in order
@@ -108,8 +108,8 @@ def evaluate(
         unit: the unit of the vertex error; None for the RMS radius of the model's initial
             template.
         sigma: the sharpness of the silhouette of the mask IoU, squared NDC units;
-            :data:`EVAL_SIGMA` (TTP's protocol) by default, None for the training renders'
-            :func:`~ttp.models.silhouette_sigma` of the image size.
+            :data:`EVAL_SIGMA` (TTP's protocol) by default; None for
+            :func:`~ttp.models.silhouette_sigma` of the image size (0.4 squared pixels).
         device: where to run; None for the model's device.
 
     Returns:

@@ -123,7 +123,7 @@ class TrainConfig:
         """The configuration measured for quick CPU runs (minutes per model).
 
         200 steps (80 rigid) of batches of 16, renders at the image size with the mask IoU's
-        sharpness (``sigma=EVAL_SIGMA``; at 64 px this raised the test mask IoU by 0.04-0.05
+        sharpness (``sigma=EVAL_SIGMA``; at 64 px this raised the test mask IoU by 0.05
         over renders at 32 px and 0.4 squared pixels, on two seeds), and the recipe's weights
         changed where short runs from a random encoder measured a cost: no texture,
         visibility, camera-flip and equivariance terms, a keypoint weight of 5 rather than 12,
