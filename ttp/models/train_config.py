@@ -132,12 +132,12 @@ class TrainConfig:
         tenth of the network's rate. The figures (synthetic birds at 64 px, width-16
         encoder, test split) are in the docs' reproduction page: the texture and visibility
         terms held the pose back (test mask IoU 0.46 with them in the second stage, 0.60
-        without), a keypoint weight of 12 pulled the silhouette off, the equivariance term
-        cost 27 % of a step and did not help in 600 steps (median rotation error 46.5
-        degrees with it, 40.8 without), the camera-flip term doubles the cost of a step, and
-        at the network's rate the template and the basis bent to absorb the early pose
-        errors (aligned vertex error 0.116 after 1200 steps at 1e-3, 0.086 after 1000 steps
-        at 1e-4).
+        without, at the softer IoU protocol of that time), a keypoint weight of 12 pulled the
+        silhouette off, the equivariance term cost 27 % of a step and did not help in 600
+        steps (median rotation error 46.5 degrees with it, 40.8 without), the camera-flip
+        term doubles the cost of a step, and at the network's rate the template and the
+        basis bent to absorb the early pose errors (aligned vertex error 0.116 after 1200
+        steps at 1e-3, 0.086 after 1000 steps at 1e-4).
 
         Args:
             keypoints: keep the keypoint terms (the "kp" setting) or not ("nokp").
