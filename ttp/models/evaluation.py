@@ -26,15 +26,13 @@ behind them (for histograms), :func:`summarize` turns those into the metrics.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from ttp.geometry.validation import check_tensor
 from ttp.metrics import aligned_vertex_error, keypoint_pck, mask_iou, rotation_error
 
 from ._runtime import load_samples, mask_pixel_extent
-from .reconstruction import MeshReconstructor
+from .reconstruction import MeshReconstructor, _check_sigma
 
 __all__ = [
     "EVAL_SIGMA",
@@ -175,10 +173,7 @@ def per_image_metrics(
         raise ValueError(f"batch_size: expected a positive int, got {batch_size!r}")
     if solver is not None and not hasattr(model, "solver"):
         raise ValueError(f"solver: {type(model).__name__} has no solver to replace")
-    if sigma is not None and (
-        isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not 0 < sigma < math.inf
-    ):
-        raise ValueError(f"sigma: expected a positive finite number or None, got {sigma!r}")
+    _check_sigma(sigma)
     device = model.template_init.device if device is None else torch.device(device)
     dtype = model.template_init.dtype
     if keypoint_matrix is not None:

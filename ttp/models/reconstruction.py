@@ -144,6 +144,14 @@ def silhouette_sigma(image_size: int) -> float:
     return SIGMA_PIXELS2 * (2.0 / image_size) ** 2
 
 
+def _check_sigma(sigma: object) -> None:
+    """Refuse a silhouette sharpness that is not None or a positive finite number."""
+    if sigma is not None and (
+        isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not 0 < sigma < math.inf
+    ):
+        raise ValueError(f"sigma: expected a positive finite number or None, got {sigma!r}")
+
+
 def canonical_view(
     dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
 ) -> torch.Tensor:

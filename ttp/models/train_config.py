@@ -11,6 +11,7 @@ from ttp.geometry.validation import check_choice
 
 from .evaluation import EVAL_SIGMA
 from .objective import EquivarianceWarps, LossWeights
+from .reconstruction import _check_sigma
 
 __all__ = ["BATCHNORM", "SCHEDULES", "TrainConfig"]
 
@@ -90,13 +91,7 @@ class TrainConfig:
         for name in ("lr", "shape_lr", "max_grad_norm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a positive number, got {getattr(self, name)!r}")
-        sigma = self.sigma
-        if sigma is not None and (
-            isinstance(sigma, bool)
-            or not isinstance(sigma, (int, float))
-            or not 0 < sigma < math.inf
-        ):
-            raise ValueError(f"sigma: expected a positive finite number or None, got {sigma!r}")
+        _check_sigma(self.sigma)
         if not isinstance(self.weights, LossWeights):
             raise TypeError(f"weights: expected LossWeights, got {type(self.weights).__name__}")
         if self.rigid_weights is not None and not isinstance(self.rigid_weights, LossWeights):
