@@ -37,7 +37,8 @@ faster with a second thread, two trainings side by side take the time of one).
 Writes to ``--out``: ``metrics.json``, ``results.md``, ``qualitative.png``, ``training.png``,
 ``basis.png``, ``rotation_errors.png``, ``meshes/*.obj`` and each run's logs, checkpoint and
 final model under ``runs/`` (a run that finds its checkpoint resumes it, so an interrupted job
-continues where it stopped). Every file is written atomically.
+continues where it stopped; checkpoints come every 100 steps at most, minutes of the full
+mode). Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -336,7 +337,7 @@ def train_config(run: Run, args: argparse.Namespace) -> TrainConfig:
         batch_size=args.batch_size,
         render_size=args.render_size,
         seed=args.seed,
-        checkpoint_every=max(run.steps // 4, 1),
+        checkpoint_every=min(max(run.steps // 4, 1), 100),  # a stop loses <= 100 steps
         progress=False,
     )
     if args.mode == "full":  # the original recipe's weights
