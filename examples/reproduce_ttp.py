@@ -35,10 +35,11 @@ or more cores, one torch thread each: a training step of these small models does
 faster with a second thread, two trainings side by side take the time of one).
 
 Writes to ``--out``: ``metrics.json``, ``results.md``, ``qualitative.png``, ``training.png``,
-``basis.png``, ``rotation_errors.png``, ``meshes/*.obj`` and each run's logs, checkpoint and
-final model under ``runs/`` (a run that finds its checkpoint resumes it, so an interrupted job
-continues where it stopped; checkpoints come every 100 steps at most, minutes of the full
-mode). Every file is written atomically.
+``basis.png``, ``rotation_errors.png``, ``meshes/*.obj`` and each run's logs, checkpoint,
+final model and test metrics (``metrics.json``, written as the run ends) under ``runs/`` (a
+run that finds its checkpoint resumes it, so an interrupted job continues where it stopped;
+checkpoints come every 100 steps at most, minutes of the full mode). Every file is written
+atomically.
 """
 
 from __future__ import annotations
@@ -415,6 +416,8 @@ def train_run(run: Run, args: argparse.Namespace) -> dict[str, object]:
     seconds = time.perf_counter() - start
     atomic_save(model.state_dict(), folder / "model.pt")
     values = per_image_metrics(model, test, keypoint_matrix=template.keypoints)
+    # the run's own row at once: a long job's finished runs are readable before its tables
+    atomic_write_text(json.dumps(summarize(values), indent=2) + "\n", folder / "metrics.json")
     return {"run": run, "values": values, "seconds": seconds}
 
 

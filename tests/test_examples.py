@@ -78,6 +78,8 @@ def test_reproduce_ttp_tiny(tmp_path: Path) -> None:
     assert abs(model_row - report["methods"]["ttp_kp"]["vertex_error"]) < 1e-4
     assert "ttp_kp_basis2" in report["seconds"] and "ttp_kp_basis4" not in report["seconds"]
     assert report["mode"] == "tiny" and report["seed"] == 0 and report["wall_seconds"] > 0
+    for name, row in report["methods"].items():  # each run's row, written as it ended
+        assert json.loads((out / "runs" / name / "metrics.json").read_text()) == row
     # the keypoint-free rows trained on the camera multiplex's keypoints (the default)
     multiplex = report["multiplex"]
     assert 0 <= multiplex["rotation_error_median_deg"] <= 180
