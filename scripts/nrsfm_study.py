@@ -10,6 +10,7 @@ Run (each part on its own, from the repository root):
     python scripts/nrsfm_study.py --part auto --out results/nrsfm_study
     python scripts/nrsfm_study.py --part k --out results/nrsfm_study
     python scripts/nrsfm_study.py --part missing --out results/nrsfm_study
+    python scripts/nrsfm_study.py --part frames --out results/nrsfm_study
     python scripts/nrsfm_study.py --figure --out results/nrsfm_study
 """
 
@@ -25,9 +26,10 @@ import numpy as np
 import torch
 
 from ttp.data import load_tracks
+from ttp.geometry import nearest_rotation
 from ttp.metrics import nrsfm_error
 from ttp.models import atomic_save_figure, atomic_write_text
-from ttp.nrsfm import fit
+from ttp.nrsfm import fit, rigid_factorization
 
 SEQUENCES = ("drink", "pickup", "yoga", "stretch", "dance")
 #: the basis sizes of the original authors (BMM)
@@ -82,7 +84,58 @@ def run(name: str, k: int | None, kind: str, level: float, root: Path) -> dict:
     }
 
 
+def aligned_to_mean(shapes: torch.Tensor, robust: bool = False, rounds: int = 30) -> torch.Tensor:
+    """(F, P, 3) every frame rotated onto the frames' mean shape by least squares (iterated
+    generalised Procrustes, rotations only), centroids removed: the object frame that a
+    method fixing each frame's rotation by its shape alone converges to. ``robust``:
+    Geman-McClure weights at twice the median residual, so that a rigid majority of points
+    sets the frame."""
+    weight = torch.ones(shapes.shape[:2], dtype=shapes.dtype)
+    centred = shapes - shapes.mean(1, keepdim=True)
+    aligned, mean = centred, centred[0]
+    for _ in range(rounds):
+        w = weight[..., None]
+        moved = centred - (w * centred).sum(1, keepdim=True) / w.sum(1, keepdim=True)
+        rotation = nearest_rotation((w * mean).mT @ moved)  # (F, 3, 3): R x_fp ~ mean_p
+        aligned = moved @ rotation.mT
+        mean = (w * aligned).sum(0) / w.sum(0)
+        mean = mean - mean.mean(0)
+        if robust:
+            residual = (aligned - mean).norm(dim=-1)
+            c2 = (2 * residual.median()) ** 2
+            weight = (c2 / (c2 + residual.square())).square()
+    return aligned
+
+
+def frames_run(name: str, root: Path) -> dict:
+    """The default fit (authors' K) in its object frame and in the frame of the step-1
+    factorisation's cameras (its camera-frame shapes rotated by them: BMM's and PTA's frame),
+    and the ground truth aligned to its own mean (the floor of the object frame)."""
+    tracks = load_tracks(root / f"{name}.mat")
+    u = torch.as_tensor(tracks.points2d())
+    truth = torch.as_tensor(tracks.shapes())
+    result = fit(u, AUTHORS_K[name])
+    cameras = rigid_factorization(
+        u, rank=result.rank, generator=torch.Generator().manual_seed(0)
+    ).rotation
+    relative = result.rotation @ cameras.mT
+    cosine = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return {
+        "sequence": name,
+        "k": AUTHORS_K[name],
+        "kind": "frames",
+        "level": 0.0,
+        "e3d": float(nrsfm_error(result.shapes, truth)),
+        "e3d_factorization_frame": float(nrsfm_error(result.shapes_camera @ cameras, truth)),
+        "e3d_truth_aligned_to_mean": float(nrsfm_error(aligned_to_mean(truth), truth)),
+        "e3d_truth_robustly_aligned": float(nrsfm_error(aligned_to_mean(truth, True), truth)),
+        "camera_difference_median_deg": float(torch.rad2deg(torch.arccos(cosine)).median()),
+    }
+
+
 def jobs(part: str) -> list[tuple[str, int | None, str, float]]:
+    if part == "frames":
+        return [(s, AUTHORS_K[s], "frames", 0.0) for s in SEQUENCES]
     if part == "bmm":
         return [(s, AUTHORS_K[s], "none", 0.0) for s in SEQUENCES]
     if part == "auto":
@@ -152,7 +205,7 @@ def table(records: list[dict]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--part", choices=("bmm", "auto", "k", "missing"))
+    parser.add_argument("--part", choices=("bmm", "auto", "k", "missing", "frames"))
     parser.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=SEQUENCES)
     parser.add_argument("--figure", action="store_true", help="draw e3D against K")
     parser.add_argument("--table", action="store_true", help="print the missing-data table")
@@ -176,7 +229,7 @@ def main() -> None:
         for job in jobs(args.part):
             if job in done or job[0] not in args.sequences:
                 continue
-            record = run(*job, root)
+            record = frames_run(job[0], root) if job[2] == "frames" else run(*job, root)
             print(json.dumps(record), flush=True)
             records.append(record)
             text = "".join(json.dumps(r) + "\n" for r in records)
