@@ -76,7 +76,12 @@ def cross2(ax: torch.Tensor, ay: torch.Tensor, bx: torch.Tensor, by: torch.Tenso
 
 def face_corners(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """``(B, F, 3, 3)`` corner coordinates ``[b, f, corner, xyz]``."""
-    return verts[:, faces]
+    batch, num_verts = verts.shape[:2]
+    # one 1-D gather of the flattened batch: its backward is an index_add, where
+    # ``verts[:, faces]`` takes an accumulating index_put (1.5x the time, forward + backward)
+    flat = faces.reshape(1, -1) + num_verts * torch.arange(batch, device=faces.device)[:, None]
+    gathered = verts.reshape(batch * num_verts, 3).index_select(0, flat.reshape(-1))
+    return gathered.view(batch, faces.shape[0], 3, 3)
 
 
 def signed_area2(corners: torch.Tensor) -> torch.Tensor:
@@ -195,7 +200,9 @@ def renderable_faces(
     """
     area2 = signed_area2(corners)
     with torch.no_grad():
-        keep = torch.isfinite(corners).flatten(2).all(dim=2) & (area2 != 0)
+        # a sum is non-finite where any term is (a reduction of bools over the 9 coordinates
+        # took 4x as long); finite coordinates whose sum overflows lie far outside any image
+        keep = torch.isfinite(corners.flatten(2).sum(2)) & (area2 != 0)
         if cull_backfaces:
             keep &= area2 < 0
     return area2, keep

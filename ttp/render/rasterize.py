@@ -150,8 +150,9 @@ def rasterize(
     slot = pixel * k + layer
     face_index = torch.full((num_pixels * k,), -1, dtype=torch.int64, device=verts.device)
     face_index[slot] = face % num_faces
-    barycentric = verts.new_zeros(num_pixels * k, 3).index_put((slot,), bary)
-    depth_map = verts.new_full((num_pixels * k,), float("inf")).index_put((slot,), z)
+    # in place into fresh tensors (autograd records the puts): no copy of the full maps
+    barycentric = verts.new_zeros(num_pixels * k, 3).index_put_((slot,), bary)
+    depth_map = verts.new_full((num_pixels * k,), float("inf")).index_put_((slot,), z)
     shape = (batch, height, width, k)
     return Fragments(
         face_index.reshape(shape), barycentric.reshape(*shape, 3), depth_map.reshape(shape)

@@ -150,8 +150,9 @@ def _edges(flat_xy: torch.Tensor, sign: torch.Tensor, chunks: RowChunks, step: f
         (ux, uy, ex, ey, ax * step, -(ux * ax + uy * ay), ax, ay, -sign * cross,
          signed_ex, signed_ey * step, signed_ey)
     )  # fmt: skip
+    # gather, not index_select along dim 1: the same copy, but gather runs on every thread
     (ux, uy, ex, ey, t1, t0, ax, ay, w0, signed_ex, w1, signed_ey) = (
-        table.index_select(1, chunks.face).view(12, 3, -1).unbind(0)
+        table.gather(1, chunks.face.expand(table.shape[0], -1)).view(12, 3, -1).unbind(0)
     )
     x0, y0 = chunks.x0, chunks.y0
     t0 = t0.addcmul_(ax, x0).addcmul_(ay, y0)
