@@ -13,6 +13,7 @@ PUBLIC = {
         "ShapeError",
         "WeakPerspectiveCamera",
         "affine_to_weak_perspective",
+        "all_finite",
         "as_dtype_of",
         "axis_angle_to_matrix",
         "axis_angle_to_quaternion",

@@ -51,6 +51,7 @@ from .so3 import (
 )
 from .validation import (
     ShapeError,
+    all_finite,
     as_dtype_of,
     check_choice,
     check_faces,
@@ -64,6 +65,7 @@ __all__ = [
     "ShapeError",
     "WeakPerspectiveCamera",
     "affine_to_weak_perspective",
+    "all_finite",
     "as_dtype_of",
     "axis_angle_to_matrix",
     "axis_angle_to_quaternion",

@@ -12,6 +12,7 @@ import torch
 
 __all__ = [
     "ShapeError",
+    "all_finite",
     "as_dtype_of",
     "check_choice",
     "check_faces",
@@ -170,23 +171,45 @@ def check_values(
     """
     if tensor.numel() == 0:
         return
-    finite = torch.isfinite(tensor)
-    if not bool(finite.all()):
-        bad = int((~finite).sum())
+    if not all_finite(tensor):
+        bad = int((~torch.isfinite(tensor)).sum())
         raise ValueError(f"{name}: expected finite values, got {bad} NaN or infinite")
     span = f"[{low}, {high}]" if low is not None and high is not None else None
-    if low is not None and bool((tensor < low).any()):
+    # the extremes, not a comparison per value: a float reduction is several times faster
+    # than a reduction of booleans (and NaN is ruled out above)
+    # (compared as tensors, so that the bound is rounded to the tensor's dtype as before)
+    smallest = tensor.min() if low is not None or positive else None
+    if low is not None and bool(smallest < low):
         expected = f"values in {span}" if span else f"values >= {low}"
-        smallest = float(tensor.min())
-        raise ValueError(f"{name}: expected {expected}, got a smallest value of {smallest}")
-    if high is not None and bool((tensor > high).any()):
+        raise ValueError(f"{name}: expected {expected}, got a smallest value of {float(smallest)}")
+    if high is not None and bool((largest := tensor.max()) > high):
         expected = f"values in {span}" if span else f"values <= {high}"
-        largest = float(tensor.max())
-        raise ValueError(f"{name}: expected {expected}, got a largest value of {largest}")
-    if positive and bool((tensor <= 0).any()):
+        raise ValueError(f"{name}: expected {expected}, got a largest value of {float(largest)}")
+    if positive and bool(smallest <= 0):
         raise ValueError(
-            f"{name}: expected positive values, got a smallest value of {float(tensor.min())}"
+            f"{name}: expected positive values, got a smallest value of {float(smallest)}"
         )
+
+
+def all_finite(tensor: torch.Tensor) -> bool:
+    """Whether every value is finite, by one float reduction (one host sync): the largest
+    magnitude is NaN or infinite exactly when some value is (``isfinite(x).all()`` reduces
+    booleans, ten times slower on a million values on the CPU). Non-floating tensors are
+    always finite.
+
+    Args:
+        tensor: any tensor.
+
+    Returns:
+        False where a value is NaN or infinite.
+
+    Example:
+        >>> all_finite(torch.tensor([1.0, -3.0e38])), all_finite(torch.tensor([0.0, float("nan")]))
+        (True, False)
+    """
+    if tensor.numel() == 0 or not (tensor.is_floating_point() or tensor.is_complex()):
+        return True
+    return bool(torch.isfinite(tensor.abs().amax()))
 
 
 def rotation_tolerance(dtype: torch.dtype) -> float:

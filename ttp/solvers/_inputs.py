@@ -7,7 +7,13 @@ from typing import NamedTuple
 
 import torch
 
-from ttp.geometry.validation import ShapeError, as_dtype_of, check_tensor, format_shape
+from ttp.geometry.validation import (
+    ShapeError,
+    all_finite,
+    as_dtype_of,
+    check_tensor,
+    format_shape,
+)
 
 
 class Correspondences(NamedTuple):
@@ -74,7 +80,7 @@ def _check_unbatched_or_batched(
 
 
 def _check_finite(x: torch.Tensor, name: str) -> None:
-    if not bool(torch.isfinite(x).all()):
+    if not all_finite(x):
         raise ValueError(f"{name}: expected finite values, got NaN or Inf")
 
 
