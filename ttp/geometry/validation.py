@@ -175,9 +175,9 @@ def check_values(
         bad = int((~torch.isfinite(tensor)).sum())
         raise ValueError(f"{name}: expected finite values, got {bad} NaN or infinite")
     span = f"[{low}, {high}]" if low is not None and high is not None else None
-    # the extremes, not a comparison per value: a float reduction is several times faster
-    # than a reduction of booleans (and NaN is ruled out above)
-    # (compared as tensors, so that the bound is rounded to the tensor's dtype as before)
+    # the extremes, not a comparison per value (a float reduction is several times faster
+    # than one of booleans; NaN is ruled out above), compared as 0-d tensors so that the bound
+    # is rounded to the tensor's dtype as an elementwise comparison rounds it
     smallest = tensor.min() if low is not None or positive else None
     if low is not None and bool(smallest < low):
         expected = f"values in {span}" if span else f"values >= {low}"
