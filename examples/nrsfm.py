@@ -10,16 +10,16 @@ the Akhter et al. sequences of ``../shared/data/nrsfm``; a ``.npy`` array ``W``;
 of ``frame,point,x,y`` rows. NaN (or an absent CSV row) marks a missing entry. Without a
 file, a synthetic sequence (a turning camera looking at a low-rank deforming shape) is made.
 
-Output (``--out FILE.npz``): ``shapes`` (F, P, 3) each frame's shape in the object frame, in
-the units of W (scale applied, centroid removed); ``shapes_camera`` (F, P, 3) the same in the
-camera frame (x, y the fitted model's projections, W up to the residual; z the depth);
-``rotations`` (F, 3, 3), ``translations``, ``scales``,
-``coefficients``, ``converged``, ``template``, ``basis``, the refinement's ``loss`` history,
-a JSON ``summary`` and, when S is given, ``e3d`` and ``e3d_camera``
-(``ttp.metrics.nrsfm_error``), which are also printed. ``--points-dir DIR`` also writes a
-point cloud per frame (``frame_0000.ply``, or ``.obj`` with ``--points-format obj``);
-``--png-dir DIR`` a picture per ``--png-every`` frames, ``--gif FILE.gif`` an animation of
-the same frames.
+Output (``--out FILE.npz``): ``shapes`` (F, P, 3) each frame's shape in the object frame (the
+frame in which most points move least), in the units of W (scale applied, centroid removed);
+``shapes_camera`` (F, P, 3) the same in the camera frame (x, y the fitted model's projections, W
+up to the residual; z the depth); ``rotations`` (F, 3, 3), ``translations``, ``scales``,
+``coefficients``, ``converged``, ``template``, ``basis``, ``frame_rotations`` (F, 3, 3: the
+model's frame to the object frame), the refinement's ``loss`` history, a JSON ``summary`` and,
+when S is given, ``e3d`` and ``e3d_camera`` (``ttp.metrics.nrsfm_error``), which are also
+printed. ``--points-dir DIR`` also writes a point cloud per frame (``frame_0000.ply``, or
+``.obj`` with ``--points-format obj``); ``--png-dir DIR`` a picture per ``--png-every`` frames,
+``--gif FILE.gif`` an animation of the same frames.
 
 Run:
     python examples/nrsfm.py ../shared/data/nrsfm/stretch.mat --k 11 --out results/stretch.npz
@@ -199,6 +199,7 @@ def main() -> None:
         "converged": result.converged,
         "template": result.template,
         "basis": result.basis,
+        "frame_rotations": result.frame_rotation,
         "loss": torch.tensor(result.history.loss),
     }
     summary = {

@@ -29,7 +29,7 @@ from ttp.data import load_tracks
 from ttp.geometry import nearest_rotation
 from ttp.metrics import nrsfm_error
 from ttp.models import atomic_save_figure, atomic_write_text
-from ttp.nrsfm import fit, rigid_factorization
+from ttp.nrsfm import fit, rigid_factorization, robust_object_frame
 
 SEQUENCES = ("drink", "pickup", "yoga", "stretch", "dance")
 #: the basis sizes of the original authors (BMM)
@@ -84,33 +84,24 @@ def run(name: str, k: int | None, kind: str, level: float, root: Path) -> dict:
     }
 
 
-def aligned_to_mean(shapes: torch.Tensor, robust: bool = False, rounds: int = 30) -> torch.Tensor:
+def aligned_to_mean(shapes: torch.Tensor, rounds: int = 30) -> torch.Tensor:
     """(F, P, 3) every frame rotated onto the frames' mean shape by least squares (iterated
-    generalised Procrustes, rotations only), centroids removed: the object frame that a
-    method fixing each frame's rotation by its shape alone converges to. ``robust``:
-    Geman-McClure weights at twice the median residual, so that a rigid majority of points
-    sets the frame."""
-    weight = torch.ones(shapes.shape[:2], dtype=shapes.dtype)
+    generalised Procrustes, rotations only), centroids removed: the least-squares object
+    frame, against ``ttp.nrsfm.robust_object_frame``'s."""
     centred = shapes - shapes.mean(1, keepdim=True)
     aligned, mean = centred, centred[0]
     for _ in range(rounds):
-        w = weight[..., None]
-        moved = centred - (w * centred).sum(1, keepdim=True) / w.sum(1, keepdim=True)
-        rotation = nearest_rotation((w * mean).mT @ moved)  # (F, 3, 3): R x_fp ~ mean_p
-        aligned = moved @ rotation.mT
-        mean = (w * aligned).sum(0) / w.sum(0)
-        mean = mean - mean.mean(0)
-        if robust:
-            residual = (aligned - mean).norm(dim=-1)
-            c2 = (2 * residual.median()) ** 2
-            weight = (c2 / (c2 + residual.square())).square()
+        rotation = nearest_rotation(mean.mT @ centred)  # (F, 3, 3): R x_fp ~ mean_p
+        aligned = centred @ rotation.mT
+        mean = aligned.mean(0)
     return aligned
 
 
 def frames_run(name: str, root: Path) -> dict:
-    """The default fit (authors' K) in its object frame and in the frame of the step-1
-    factorisation's cameras (its camera-frame shapes rotated by them: BMM's and PTA's frame),
-    and the ground truth aligned to its own mean (the floor of the object frame)."""
+    """The default fit (authors' K) in its object frame (the robust one), in the least-squares
+    object frame and in the frame of the step-1 factorisation's cameras (its camera-frame
+    shapes rotated by them: BMM's and PTA's frame); and the ground truth rotated per frame
+    into the two object frames, scored against itself (each frame's floor)."""
     tracks = load_tracks(root / f"{name}.mat")
     u = torch.as_tensor(tracks.points2d())
     truth = torch.as_tensor(tracks.shapes())
@@ -118,7 +109,11 @@ def frames_run(name: str, root: Path) -> dict:
     cameras = rigid_factorization(
         u, rank=result.rank, generator=torch.Generator().manual_seed(0)
     ).rotation
-    relative = result.rotation @ cameras.mT
+    # the refined model's cameras and the step-1 ones differ by one rotation Q of the whole
+    # sequence (refined ~ R_fact Q) besides the per-frame differences: remove it first
+    refined = result.rotation @ result.frame_rotation
+    common = nearest_rotation((cameras.mT @ refined).sum(0))
+    relative = refined @ (cameras @ common).mT
     cosine = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
     return {
         "sequence": name,
@@ -126,9 +121,10 @@ def frames_run(name: str, root: Path) -> dict:
         "kind": "frames",
         "level": 0.0,
         "e3d": float(nrsfm_error(result.shapes, truth)),
+        "e3d_least_squares_frame": float(nrsfm_error(aligned_to_mean(result.shapes), truth)),
         "e3d_factorization_frame": float(nrsfm_error(result.shapes_camera @ cameras, truth)),
-        "e3d_truth_aligned_to_mean": float(nrsfm_error(aligned_to_mean(truth), truth)),
-        "e3d_truth_robustly_aligned": float(nrsfm_error(aligned_to_mean(truth, True), truth)),
+        "e3d_truth_least_squares_frame": float(nrsfm_error(aligned_to_mean(truth), truth)),
+        "e3d_truth_robust_frame": float(nrsfm_error(robust_object_frame(truth).shapes, truth)),
         "camera_difference_median_deg": float(torch.rad2deg(torch.arccos(cosine)).median()),
     }
 

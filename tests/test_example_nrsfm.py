@@ -49,6 +49,9 @@ def _check_outputs(path: Path, frames: int, points: int, k: int) -> dict[str, np
     rotated = out["shapes"] @ out["rotations"].transpose(0, 2, 1)
     centred = out["shapes_camera"] - out["shapes_camera"].mean(1, keepdims=True)
     assert np.allclose(rotated, centred, atol=1e-9)
+    # the model's frame: template + coefficients @ basis, seen by rotations @ frame_rotations
+    assert out["frame_rotations"].shape == (frames, 3, 3)
+    assert np.allclose(np.linalg.det(out["frame_rotations"]), 1.0)
     summary = json.loads(str(out["summary"]))  # the keys other people's scripts read
     assert {"sequence", "frames", "points", "k", "iterations", "seconds", "loss"} <= set(summary)
     assert summary["k"] == k and (summary["frames"], summary["points"]) == (frames, points)

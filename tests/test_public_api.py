@@ -159,6 +159,7 @@ PUBLIC = {
         "DeformableShapeModel",
         "FitHistory",
         "NRSfMResult",
+        "ObjectFrame",
         "PriorFreeShapes",
         "RigidFactorization",
         "camera_frame_shapes",
@@ -168,6 +169,7 @@ PUBLIC = {
         "object_frame_shapes",
         "prior_free_shapes",
         "rigid_factorization",
+        "robust_object_frame",
     ],
     "ttp.data": [
         "CUBKeypoints",

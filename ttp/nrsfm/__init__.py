@@ -20,10 +20,13 @@ The model is a template :math:`T` ``(P, 3)`` and a basis of :math:`K` modes :mat
   gradient descent through the solve.
 - :func:`object_frame_shapes` and :func:`camera_frame_shapes`: the reconstruction of a solve
   in the units of the image points.
+- :func:`robust_object_frame`: every frame's shape rotated into the frame in which most
+  points move least (the frame of :func:`fit`'s shapes).
 """
 
 from .factorization import RigidFactorization, rigid_factorization
 from .fitting import FitHistory, fit_shape_model
+from .frame import ObjectFrame, robust_object_frame
 from .model import DeformableShapeModel, camera_frame_shapes, object_frame_shapes
 from .pipeline import NRSfMResult, choose_num_modes, fit
 from .prior_free import PriorFreeShapes, prior_free_shapes
@@ -32,6 +35,7 @@ __all__ = [
     "DeformableShapeModel",
     "FitHistory",
     "NRSfMResult",
+    "ObjectFrame",
     "PriorFreeShapes",
     "RigidFactorization",
     "camera_frame_shapes",
@@ -41,4 +45,5 @@ __all__ = [
     "object_frame_shapes",
     "prior_free_shapes",
     "rigid_factorization",
+    "robust_object_frame",
 ]

@@ -9,7 +9,9 @@ r"""``fit(tracks)``: NR-SfM with one set of defaults, from 2D tracks to shapes a
    through :class:`~ttp.solvers.PoseDeformSolver`.
 4. :func:`prior_free_shapes` once more, for the refined cameras and with the refined model's
    projections in place of the tracks (so noise and missing entries take the model's
-   estimate), gives the shapes returned.
+   estimate), gives the shapes.
+5. :func:`robust_object_frame` rotates each frame's shape into the frame in which most
+   points move least, the frame of the shapes and rotations returned.
 
 Without ``k``, K is the number of principal modes that hold 99% of the variance of the
 step-2 shapes about their mean (computed at the rank of K = 15, capped at 15).
@@ -27,6 +29,7 @@ from ttp.geometry.validation import ShapeError, check_tensor
 from ._checks import _check_points, _check_values, _masked, _non_negative_float, _positive_int
 from .factorization import rigid_factorization
 from .fitting import FitHistory, fit_shape_model
+from .frame import robust_object_frame
 from .prior_free import prior_free_shapes
 
 __all__ = ["NRSfMResult", "choose_num_modes", "fit"]
@@ -42,17 +45,23 @@ class NRSfMResult:
     """The output of :func:`fit`.
 
     Attributes:
-        shapes: (F, P, 3) each frame's shape in the object frame, in the units of the points
-            (scale applied, each frame's centroid removed).
+        shapes: (F, P, 3) each frame's shape in the object frame (:func:`robust_object_frame`:
+            the frame in which most points move least), in the units of the points (scale
+            applied, each frame's centroid removed).
         shapes_camera: (F, P, 3) the same in the camera frame: x, y the refined model's
             projections (the image points up to the fit's residual; a frame whose final
             solve did not converge keeps its visible image points), z the depth.
-        rotation: (F, 3, 3) object-to-camera rotations.
+        rotation: (F, 3, 3) object-to-camera rotations: ``shapes_camera[f]`` is
+            ``shapes[f] @ rotation[f].mT`` up to a per-frame offset.
         translation: (F, 2) translations, in the units of the points.
         scale: (F,) scales.
         coefficients: (F, K) each frame's coefficients of the basis.
         template: (P, 3) the learned template, zero mean and unit RMS radius.
-        basis: (K, P, 3) the learned modes, unit RMS each.
+        basis: (K, P, 3) the learned modes, unit RMS each. Template, basis and coefficients
+            are in the model's own frame: frame f's model shape ``template + coefficients[f]
+            @ basis`` is seen by the camera ``rotation[f] @ frame_rotation[f]``.
+        frame_rotation: (F, 3, 3) the rotation of each frame from the model's frame into
+            the object frame of ``shapes``.
         converged: (F,) whether each frame's final camera solve converged.
         num_modes: K.
         rank: the factorisation's rank.
@@ -68,6 +77,7 @@ class NRSfMResult:
     coefficients: torch.Tensor
     template: torch.Tensor
     basis: torch.Tensor
+    frame_rotation: torch.Tensor
     converged: torch.Tensor
     num_modes: int
     rank: int
@@ -227,15 +237,17 @@ def fit(
         denoised = torch.where(out.converged[:, None, None], out.projected, masked)
         seen = torch.where(out.converged[:, None], torch.ones_like(visibility), visibility)
         final = prior_free_shapes(denoised, out.rotation, out.scale, out.translation, seen)
+        frame = robust_object_frame(final.shapes)
     return NRSfMResult(
-        shapes=final.shapes,
+        shapes=frame.shapes,
         shapes_camera=final.shapes_camera,
-        rotation=out.rotation,
+        rotation=out.rotation @ frame.rotation.mT,
         translation=out.translation,
         scale=out.scale,
         coefficients=out.coefficients,
         template=model.normalized_template().detach(),
         basis=model.normalized_basis().detach(),
+        frame_rotation=frame.rotation,
         converged=out.converged,
         num_modes=k,
         rank=rank,
