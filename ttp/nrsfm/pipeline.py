@@ -58,8 +58,9 @@ class NRSfMResult:
         coefficients: (F, K) each frame's coefficients of the basis.
         template: (P, 3) the learned template, zero mean and unit RMS radius.
         basis: (K, P, 3) the learned modes, unit RMS each. Template, basis and coefficients
-            are in the model's own frame: frame f's model shape ``template + coefficients[f]
-            @ basis`` is seen by the camera ``rotation[f] @ frame_rotation[f]``.
+            are in the model's own frame: frame f's model shape, ``template +
+            (coefficients[f, :, None, None] * basis).sum(0)``, projects through the rotation
+            ``rotation[f] @ frame_rotation[f]`` with ``scale[f]`` and ``translation[f]``.
         frame_rotation: (F, 3, 3) the rotation of each frame from the model's frame into
             the object frame of ``shapes``.
         converged: (F,) whether each frame's final camera solve converged.
