@@ -83,6 +83,8 @@ def test_float32_and_bad_inputs() -> None:
         robust_object_frame(bad)
     with pytest.raises(ValueError, match="max_rounds"):
         robust_object_frame(frames, max_rounds=0)
+    with pytest.raises(TypeError, match="shapes: expected a floating-point tensor"):
+        robust_object_frame(frames.long())
 
 
 def test_fit_returns_one_consistent_frame() -> None:
