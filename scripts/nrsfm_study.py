@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ttp.data import load_tracks
-from ttp.geometry import nearest_rotation
+from ttp.geometry import geodesic_distance, nearest_rotation
 from ttp.metrics import nrsfm_error
 from ttp.models import atomic_save_figure, atomic_write_text
 from ttp.nrsfm import fit, rigid_factorization, robust_object_frame
@@ -113,8 +113,6 @@ def frames_run(name: str, root: Path) -> dict:
     # sequence (refined ~ R_fact Q) besides the per-frame differences: remove it first
     refined = result.rotation @ result.frame_rotation
     common = nearest_rotation((cameras.mT @ refined).sum(0))
-    relative = refined @ (cameras @ common).mT
-    cosine = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
     return {
         "sequence": name,
         "k": AUTHORS_K[name],
@@ -125,7 +123,9 @@ def frames_run(name: str, root: Path) -> dict:
         "e3d_factorization_frame": float(nrsfm_error(result.shapes_camera @ cameras, truth)),
         "e3d_truth_least_squares_frame": float(nrsfm_error(aligned_to_mean(truth), truth)),
         "e3d_truth_robust_frame": float(nrsfm_error(robust_object_frame(truth).shapes, truth)),
-        "camera_difference_median_deg": float(torch.rad2deg(torch.arccos(cosine)).median()),
+        "camera_difference_median_deg": float(
+            geodesic_distance(refined, cameras @ common).rad2deg().median()
+        ),
     }
 
 
