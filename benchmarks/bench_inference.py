@@ -11,7 +11,11 @@ Groups ``ttp inference B=<B> threads=<T>`` (B in {1, 32}, T in {1, 2}) hold:
 
 - ``model``: ``model(images)`` end to end, mesh out (``.vertices``);
 - ``encoder``, ``head``, ``solve``: the three parts on the same inputs (the solve on the
-  head's points), so their medians show where the time goes.
+  head's points), so their medians show where the time goes;
+- ``model for_inference`` and ``model for_inference bfloat16``: the same model's
+  :meth:`~ttp.models.TTP.for_inference` copies (batch norms folded, channels-last; the
+  second with bfloat16 convolutions), end to end; ``extra_info["max_point_difference"]`` is
+  their largest regressed-point difference to the model's, in NDC.
 
 ``extra_info`` of ``encoder``: ``gflops`` (multiply-adds x 2 of its convolutions and linear
 layers, counted by forward hooks), ``matmul_gflops_per_s`` (a 1024 x 1024 float32 matmul
@@ -96,7 +100,10 @@ def threads(request):
 
 @pytest.mark.parametrize("threads", THREADS, indirect=True, ids=lambda t: f"threads={t}")
 @pytest.mark.parametrize("batch", BATCHES, ids=lambda b: f"B={b}")
-@pytest.mark.parametrize("part", ["model", "encoder", "head", "solve"])
+@pytest.mark.parametrize(
+    "part",
+    ["model", "encoder", "head", "solve", "model for_inference", "model for_inference bfloat16"],
+)
 def test_inference(benchmark, model, batch, threads, part):
     benchmark.group = f"ttp inference B={batch} threads={threads}"
     benchmark.name = part
@@ -104,8 +111,15 @@ def test_inference(benchmark, model, batch, threads, part):
     with torch.no_grad():
         features = model.encoder(images).flatten(1)
         points, visibility = model.regress(images)
+    copies = {
+        "model for_inference": lambda: model.for_inference(),
+        "model for_inference bfloat16": lambda: model.for_inference(bfloat16=True),
+    }
+    fast = copies[part]() if part in copies else None
     calls = {
         "model": lambda: model(images).vertices,
+        "model for_inference": lambda: fast(images).vertices,
+        "model for_inference bfloat16": lambda: fast(images).vertices,
         "encoder": lambda: model.encoder(images),
         "head": lambda: model.head(features),
         "solve": lambda: model.solver(points, model.template, model.basis, visibility).vertices,
@@ -118,6 +132,10 @@ def test_inference(benchmark, model, batch, threads, part):
             matmul_gflops_per_s=round(rate, 1),
             floor_ms=round(1e3 * gflops / rate, 2),
         )
+    if fast is not None:
+        with torch.no_grad():
+            difference = (fast.regress(images)[0] - points).abs().max()
+        benchmark.extra_info["max_point_difference"] = float(difference)
     with torch.no_grad():
         out = benchmark(calls[part])
     assert torch.isfinite(out).all()

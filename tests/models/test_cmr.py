@@ -90,3 +90,12 @@ def test_errors() -> None:
     model = CMRBaseline(verts, faces, encoder=encoder, hidden=8)
     with pytest.raises(ShapeError, match="image"):
         model(torch.rand(3, 16, 16))
+
+
+def test_for_inference(images: torch.Tensor) -> None:
+    model = tiny_model("cmr").eval()
+    fast = model.for_inference(bfloat16=True)
+    with torch.no_grad():
+        expected, got = model(images), fast(images)
+    assert got.vertices.dtype == torch.float32
+    torch.testing.assert_close(got.vertices, expected.vertices, rtol=0.05, atol=0.05)

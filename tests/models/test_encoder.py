@@ -110,3 +110,92 @@ def test_channels_last_input_is_safe_with_one_thread() -> None:
         check=False,
     )
     assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]
+
+
+def _trained_encoder(width: int = 8) -> ResNet18Encoder:
+    """An encoder whose batch norms hold non-trivial affine parameters and statistics."""
+    torch.manual_seed(0)
+    encoder = ResNet18Encoder(width=width)
+    with torch.no_grad():
+        for module in encoder.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.weight.uniform_(0.5, 1.5)
+                module.bias.uniform_(-0.2, 0.2)
+        for _ in range(3):  # running statistics from data
+            encoder(torch.rand(4, 3, 64, 64))
+    return encoder.eval()
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_for_inference_matches_the_encoder(channels_last: bool) -> None:
+    encoder = _trained_encoder()
+    fast = encoder.for_inference(channels_last=channels_last)
+    image = torch.rand(3, 3, 64, 64)
+    with torch.no_grad():
+        expected, got = encoder(image), fast(image)
+        torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
+        for name, x in fast.trunk_features(image).items():
+            torch.testing.assert_close(x, encoder.trunk_features(image)[name], rtol=1e-4, atol=1e-5)
+    assert got.is_contiguous() and got.dtype == torch.float32
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert not any(p.requires_grad for p in fast.parameters())
+    # the original keeps its norms and its gradients
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in encoder.modules()) == 20
+    assert all(p.requires_grad for p in encoder.parameters())
+
+
+def test_for_inference_bfloat16_is_close_in_float32() -> None:
+    encoder = _trained_encoder()
+    fast = encoder.for_inference(bfloat16=True)
+    image = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        expected, got = encoder(image), fast(image)
+    assert got.dtype == torch.float32
+    relative = float((got - expected).norm() / expected.norm())
+    assert 0 < relative < 3e-2, relative  # bfloat16 keeps 8 bits of mantissa
+
+
+def test_for_inference_errors() -> None:
+    fast = _trained_encoder().for_inference()
+    with pytest.raises(RuntimeError, match="train: this encoder is an inference copy"):
+        fast.train()
+    fast.eval()  # eval stays allowed
+    with pytest.raises(ValueError, match="already an inference copy"):
+        fast.for_inference()
+    with pytest.raises(TypeError, match="channels_last: expected a bool"):
+        _trained_encoder().for_inference(channels_last=1)
+    with pytest.raises(TypeError, match="bfloat16: expected a bool"):
+        _trained_encoder().for_inference(bfloat16="yes")
+
+
+INPUT_GRADIENT_SCRIPT = """
+import torch
+torch.set_num_threads(1)
+from ttp.models.encoder import ResNet18Encoder
+torch.manual_seed(0)
+encoder = ResNet18Encoder(width=4).eval()
+fast = encoder.for_inference()
+for _ in range(4):
+    image = torch.rand(8, 3, 32, 32, requires_grad=True)
+    fast(image).square().sum().backward()
+    reference = image.detach().clone().requires_grad_(True)
+    encoder(reference).square().sum().backward()
+    assert (image.grad - reference.grad).norm() <= 1e-4 * reference.grad.norm()
+print("ok")
+"""
+
+
+def test_for_inference_gradient_to_the_image_is_safe_with_one_thread() -> None:
+    """A gradient to the image (an attack, a saliency map) runs the backward of the inference
+    copy's convolutions, which take an NCHW input then (see the channels-last test above)."""
+    import subprocess
+    import sys
+
+    result = subprocess.run(
+        [sys.executable, "-c", INPUT_GRADIENT_SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]

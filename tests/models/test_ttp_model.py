@@ -288,3 +288,28 @@ def test_head_choice_is_checked() -> None:
 
     with pytest.raises(TypeError, match="ResNet18Encoder"):
         TTP(verts, faces, encoder=Encoder(), head="soft_argmax")
+
+
+@pytest.mark.parametrize("head", ["linear", "soft_argmax"])
+def test_for_inference_is_the_same_model(images: torch.Tensor, head: str) -> None:
+    verts, faces = tiny_mesh()
+    torch.manual_seed(0)
+    encoder = ResNet18Encoder(out_channels=16, width=4, output_size=2)
+    model = TTP(verts, faces, num_basis=2, encoder=encoder, head=head).eval()
+    fast = model.for_inference()
+    assert type(fast) is TTP and not fast.training
+    assert not any(p.requires_grad for p in fast.parameters())
+    assert all(p.requires_grad for p in model.parameters()) and fast.encoder is not model.encoder
+    with torch.no_grad():
+        expected, got = model(images), fast(images)
+    torch.testing.assert_close(got.points2d, expected.points2d, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got.vertices, expected.vertices, rtol=1e-3, atol=1e-4)
+    with pytest.raises(RuntimeError, match="inference copy"):
+        fast.train()
+
+
+def test_for_inference_needs_the_resnet_encoder(images: torch.Tensor) -> None:
+    model = tiny_model()
+    model.encoder = torch.nn.Sequential(torch.nn.Conv2d(3, 16, 8, 8), torch.nn.AdaptiveAvgPool2d(2))
+    with pytest.raises(TypeError, match="for_inference: expected the model's encoder"):
+        model.for_inference()

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import copy
 import os
 
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from ttp.geometry.validation import check_tensor
 
@@ -32,6 +34,21 @@ class _BasicBlock(nn.Module):
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         return self.relu(self.bn2(self.conv2(out)) + identity)
+
+
+def _fold_batch_norms(trunk: nn.ModuleDict) -> None:
+    """Fold every BatchNorm2d of the trunk into the convolution before it (eval statistics),
+    in place; the folded norms become identities."""
+    trunk["conv1"] = fuse_conv_bn_eval(trunk["conv1"], trunk["bn1"])
+    trunk["bn1"] = nn.Identity()
+    for block in trunk.modules():
+        if not isinstance(block, _BasicBlock):
+            continue
+        block.conv1, block.bn1 = fuse_conv_bn_eval(block.conv1, block.bn1), nn.Identity()
+        block.conv2, block.bn2 = fuse_conv_bn_eval(block.conv2, block.bn2), nn.Identity()
+        if block.downsample is not None:
+            conv, norm = block.downsample
+            block.downsample = nn.Sequential(fuse_conv_bn_eval(conv, norm), nn.Identity())
 
 
 def _resnet18_trunk(width: int) -> nn.ModuleDict:
@@ -104,6 +121,10 @@ class ResNet18Encoder(nn.Module):
         )
         self.out_channels = out_channels
         self.output_size = output_size
+        #: set by :meth:`for_inference`: norms folded, optional channels-last and bfloat16
+        self.inference_only = False
+        self.channels_last = False
+        self.compute_dtype: torch.dtype | None = None
         if pretrained is not None:
             if width != 64:
                 raise ValueError(f"pretrained: weights need width=64, got width={width}")
@@ -128,19 +149,68 @@ class ResNet18Encoder(nn.Module):
         """The trunk's base width (``layer1``'s channels; ``layerK`` has ``2^(K-1)`` times it)."""
         return self.trunk["conv1"].out_channels
 
-    def trunk_features(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The trunk's maps: ``"layer1"`` ... ``"layer4"``, strides 4, 8, 16 and 32.
+    def for_inference(
+        self, *, channels_last: bool = True, bfloat16: bool = False
+    ) -> ResNet18Encoder:
+        """A copy for inference only: eval mode, every batch norm folded into its convolution
+        (the same function up to rounding), optionally channels-last weights and bfloat16
+        arithmetic. The copy cannot be put back in training mode.
 
         Args:
-            image: (B, 3, H, W) images in [0, 1].
+            channels_last: keep the weights and maps channels-last (NHWC), the layout
+                oneDNN's CPU convolutions are fastest in.
+            bfloat16: run the convolutions in bfloat16 (``torch.autocast``) and return the
+                maps in the input's dtype: about 0.5 % relative error in the output map, and
+                faster only on CPUs with bfloat16 instructions (AVX512-BF16, AMX).
 
         Returns:
-            The maps by layer name, ``(B, 2^(K-1) width, H / 2^(K+1), W / 2^(K+1))``.
+            The new encoder (this one is unchanged).
+
+        Example:
+            >>> encoder = ResNet18Encoder(width=8).eval()
+            >>> fast = encoder.for_inference()
+            >>> image = torch.rand(1, 3, 64, 64)
+            >>> with torch.no_grad():
+            ...     bool(torch.allclose(fast(image), encoder(image), atol=1e-5))
+            True
         """
+        for name, value in (("channels_last", channels_last), ("bfloat16", bfloat16)):
+            if not isinstance(value, bool):
+                raise TypeError(f"{name}: expected a bool, got {type(value).__name__}")
+        if self.inference_only:
+            raise ValueError("for_inference: this encoder is already an inference copy")
+        encoder = copy.deepcopy(self).eval()
+        with torch.no_grad():
+            _fold_batch_norms(encoder.trunk)
+        encoder.inference_only = True
+        encoder.channels_last = channels_last
+        encoder.compute_dtype = torch.bfloat16 if bfloat16 else None
+        if channels_last:
+            encoder.to(memory_format=torch.channels_last)
+        for parameter in encoder.parameters():
+            parameter.requires_grad_(False)
+        return encoder
+
+    def train(self, mode: bool = True) -> ResNet18Encoder:
+        if mode and self.inference_only:
+            raise RuntimeError(
+                "train: this encoder is an inference copy (for_inference folded its batch "
+                "norms); train the original"
+            )
+        return super().train(mode)
+
+    def _autocast(self, image: torch.Tensor) -> torch.autocast:
+        dtype = self.compute_dtype
+        return torch.autocast(image.device.type, dtype=dtype, enabled=dtype is not None)
+
+    def _trunk(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         check_tensor(image, "image", (None, 3, None, None))
-        # contiguous (NCHW): oneDNN's CPU convolutions on channels-last inputs with few
-        # channels corrupt the heap with one thread (torch 2.13; tests/models/test_encoder.py)
-        x = ((image - self.mean) / self.std).contiguous()
+        x = (image - self.mean) / self.std
+        # contiguous NCHW wherever a backward may run: oneDNN's CPU convolution backward on
+        # channels-last inputs with few channels corrupted the heap with one thread (torch
+        # 2.13; tests/models/test_encoder.py)
+        last = self.channels_last and not (torch.is_grad_enabled() and image.requires_grad)
+        x = x.contiguous(memory_format=torch.channels_last if last else torch.contiguous_format)
         for name in ("conv1", "bn1", "relu", "maxpool"):
             x = self.trunk[name](x)
         features = {}
@@ -148,9 +218,25 @@ class ResNet18Encoder(nn.Module):
             x = features[name] = self.trunk[name](x)
         return features
 
+    def trunk_features(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The trunk's maps: ``"layer1"`` ... ``"layer4"``, strides 4, 8, 16 and 32.
+
+        Args:
+            image: (B, 3, H, W) images in [0, 1].
+
+        Returns:
+            The maps by layer name, ``(B, 2^(K-1) width, H / 2^(K+1), W / 2^(K+1))``, in the
+            image's dtype.
+        """
+        with self._autocast(image):
+            features = self._trunk(image)
+        return {name: x.to(image.dtype) for name, x in features.items()}
+
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) images in [0, 1] -> (B, out_channels, output_size, output_size)."""
-        return self.reduce(self.trunk_features(image)["layer4"])
+        with self._autocast(image):
+            out = self.reduce(self._trunk(image)["layer4"])
+        return out.to(image.dtype).contiguous()
 
 
 def feature_dim(encoder: nn.Module) -> int:

@@ -11,6 +11,7 @@ alike.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -26,6 +27,8 @@ from ttp.render import (
     soft_silhouette,
     visible_vertices,
 )
+
+from .encoder import ResNet18Encoder
 
 __all__ = [
     "MeshReconstructor",
@@ -322,6 +325,36 @@ class MeshReconstructor(nn.Module):
     def num_verts(self) -> int:
         """N, the number of vertices."""
         return self.template_init.shape[0]
+
+    def for_inference(self, *, channels_last: bool = True, bfloat16: bool = False):
+        """A copy for inference only: eval mode, no parameter requiring gradients, and the
+        encoder's :meth:`~ttp.models.ResNet18Encoder.for_inference` copy (batch norms folded,
+        channels-last, optionally bfloat16 convolutions). The solve, the mesh and the renders
+        are unchanged and stay in the model's dtype. This model is unchanged.
+
+        Args:
+            channels_last: see :meth:`~ttp.models.ResNet18Encoder.for_inference`.
+            bfloat16: see :meth:`~ttp.models.ResNet18Encoder.for_inference`.
+
+        Returns:
+            The new model, of this model's class.
+
+        Raises:
+            TypeError: the model's ``encoder`` is not a ResNet18Encoder, or a flag is not a
+                bool.
+        """
+        encoder = getattr(self, "encoder", None)
+        if not isinstance(encoder, ResNet18Encoder):
+            raise TypeError(
+                f"for_inference: expected the model's encoder to be a ResNet18Encoder, got "
+                f"{type(encoder).__name__}"
+            )
+        fast = encoder.for_inference(channels_last=channels_last, bfloat16=bfloat16)
+        model = copy.deepcopy(self, {id(encoder): fast})
+        model.eval()
+        for parameter in model.parameters():
+            parameter.requires_grad_(False)
+        return model
 
     def _check_image(self, image: object) -> None:
         check_tensor(image, "image", (None, 3, None, None))

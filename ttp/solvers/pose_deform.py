@@ -39,7 +39,8 @@ class PoseDeformSolver(nn.Module):
       ``ttp.solvers.implicit``. It reaches the joint minimum of :math:`l`.
     - ``"alternate"``: the paper's scheme, ``n_iters`` rounds of a pose solve
       (:class:`~ttp.solvers.PoseSolver` on the current shape) then the ridge solve, from
-      :math:`c = 0`; differentiated through the unrolled rounds (each pose solve implicitly).
+      :math:`c = 0`, each round after the first starting from the previous round's pose
+      (native backend); differentiated through the unrolled rounds (each pose solve implicitly).
       It need not reach the joint minimum.
 
     Args:
@@ -140,7 +141,7 @@ class PoseDeformSolver(nn.Module):
             c, converged, iterations = out.coefficients, out.converged, out.iterations
         else:
             c = data.points2d.new_zeros(data.points2d.shape[0], data.num_modes)
-            iterations = 0
+            iterations, previous = 0, None
             for _ in range(self.n_iters):
                 rigid = Correspondences(
                     data.points2d,
@@ -149,8 +150,15 @@ class PoseDeformSolver(nn.Module):
                     data.basis[..., :0, :, :],
                     data.gamma,
                 )
-                out = solve(rigid, self.options)
+                out = solve(rigid, self.options, previous)
                 c = ridge_coefficients(data, out.rotation, out.translation, out.scale)
+                if self.options.backend == "native":  # the next round starts at this pose
+                    previous = wp.State(
+                        out.rotation.detach(),
+                        out.translation.detach(),
+                        out.scale.detach().log(),
+                        c.new_zeros(c.shape[0], 0),
+                    )
                 iterations = iterations + out.iterations
             converged = out.converged
         vertices = data.deform(c)
