@@ -99,6 +99,12 @@ class ResNet18Encoder(nn.Module):
         torch.Size([2, 256, 4, 4])
     """
 
+    #: set on the copies of :meth:`for_inference`: norms folded, channels-last, bfloat16
+    #: (class defaults, so that encoders pickled before these existed still load)
+    inference_only: bool = False
+    channels_last: bool = False
+    compute_dtype: torch.dtype | None = None
+
     def __init__(
         self,
         out_channels: int = 256,
@@ -121,10 +127,6 @@ class ResNet18Encoder(nn.Module):
         )
         self.out_channels = out_channels
         self.output_size = output_size
-        #: set by :meth:`for_inference`: norms folded, optional channels-last and bfloat16
-        self.inference_only = False
-        self.channels_last = False
-        self.compute_dtype: torch.dtype | None = None
         if pretrained is not None:
             if width != 64:
                 raise ValueError(f"pretrained: weights need width=64, got width={width}")

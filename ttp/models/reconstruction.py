@@ -326,7 +326,9 @@ class MeshReconstructor(nn.Module):
         """N, the number of vertices."""
         return self.template_init.shape[0]
 
-    def for_inference(self, *, channels_last: bool = True, bfloat16: bool = False):
+    def for_inference(
+        self, *, channels_last: bool = True, bfloat16: bool = False
+    ) -> MeshReconstructor:
         """A copy for inference only: eval mode, no parameter requiring gradients, and the
         encoder's :meth:`~ttp.models.ResNet18Encoder.for_inference` copy (batch norms folded,
         channels-last, optionally bfloat16 convolutions). The solve, the mesh and the renders

@@ -156,7 +156,7 @@ class PoseDeformSolver(nn.Module):
                     previous = wp.State(
                         out.rotation.detach(),
                         out.translation.detach(),
-                        out.scale.detach().log(),
+                        out.scale.detach().clamp(min=torch.finfo(c.dtype).tiny).log(),
                         c.new_zeros(c.shape[0], 0),
                     )
                 iterations = iterations + out.iterations
