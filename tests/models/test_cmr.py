@@ -94,8 +94,12 @@ def test_errors() -> None:
 
 def test_for_inference(images: torch.Tensor) -> None:
     model = tiny_model("cmr").eval()
-    fast = model.for_inference(bfloat16=True)
+    fast, fast_bf16 = model.for_inference(), model.for_inference(bfloat16=True)
     with torch.no_grad():
-        expected, got = model(images), fast(images)
-    assert got.vertices.dtype == torch.float32
-    torch.testing.assert_close(got.vertices, expected.vertices, rtol=0.05, atol=0.05)
+        expected, got, got_bf16 = model(images), fast(images), fast_bf16(images)
+    assert type(fast) is CMRBaseline and not fast.training
+    assert not any(p.requires_grad for p in fast.parameters())
+    torch.testing.assert_close(got.vertices, expected.vertices, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got.camera.rotation, expected.camera.rotation, rtol=1e-4, atol=1e-5)
+    assert got_bf16.vertices.dtype == torch.float32
+    torch.testing.assert_close(got_bf16.vertices, expected.vertices, rtol=0.05, atol=0.05)

@@ -157,7 +157,7 @@ def test_for_inference_bfloat16_is_close_in_float32() -> None:
 
 def test_for_inference_errors() -> None:
     fast = _trained_encoder().for_inference()
-    with pytest.raises(RuntimeError, match="train: this encoder is an inference copy"):
+    with pytest.raises(RuntimeError, match="train: this is an inference copy"):
         fast.train()
     fast.eval()  # eval stays allowed
     with pytest.raises(ValueError, match="already an inference copy"):
@@ -168,34 +168,31 @@ def test_for_inference_errors() -> None:
         _trained_encoder().for_inference(bfloat16="yes")
 
 
-INPUT_GRADIENT_SCRIPT = """
-import torch
-torch.set_num_threads(1)
-from ttp.models.encoder import ResNet18Encoder
-torch.manual_seed(0)
-encoder = ResNet18Encoder(width=4).eval()
-fast = encoder.for_inference()
-for _ in range(4):
-    image = torch.rand(8, 3, 32, 32, requires_grad=True)
-    fast(image).square().sum().backward()
-    reference = image.detach().clone().requires_grad_(True)
-    encoder(reference).square().sum().backward()
-    assert (image.grad - reference.grad).norm() <= 1e-4 * reference.grad.norm()
-print("ok")
-"""
+def test_for_inference_refuses_gradients_and_float64_bfloat16() -> None:
+    fast = _trained_encoder().for_inference()
+    image = torch.rand(1, 3, 32, 32, requires_grad=True)
+    with pytest.raises(RuntimeError, match="image: an inference copy"):
+        fast(image)
+    with torch.no_grad():  # no gradient wanted: fine
+        assert fast(image).shape == (1, 256, 4, 4)
+    double = _trained_encoder().double()
+    with pytest.raises(ValueError, match="bfloat16: needs a float32 encoder"):
+        double.for_inference(bfloat16=True)
+    fast64 = double.for_inference()
+    image64 = torch.rand(1, 3, 32, 32, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(fast64(image64), double(image64), rtol=1e-10, atol=1e-12)
 
 
-def test_for_inference_gradient_to_the_image_is_safe_with_one_thread() -> None:
-    """A gradient to the image (an attack, a saliency map) runs the backward of the inference
-    copy's convolutions, which take an NCHW input then (see the channels-last test above)."""
-    import subprocess
-    import sys
-
-    result = subprocess.run(
-        [sys.executable, "-c", INPUT_GRADIENT_SCRIPT],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]
+def test_a_plain_encoder_leaves_the_callers_autocast_alone() -> None:
+    """Only an inference copy with ``bfloat16`` opens an autocast region: a plain encoder runs
+    under the caller's, and on devices autocast does not know (``meta``)."""
+    encoder = ResNet18Encoder(width=4).eval()
+    seen = []
+    hook = encoder.trunk["conv1"].register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        encoder(torch.rand(1, 3, 32, 32))
+    hook.remove()
+    assert seen == [torch.bfloat16]
+    meta = ResNet18Encoder(width=4).to("meta")
+    assert meta(torch.rand(1, 3, 64, 64, device="meta")).shape == (1, 256, 4, 4)

@@ -306,6 +306,7 @@ def test_for_inference_is_the_same_model(images: torch.Tensor, head: str) -> Non
     torch.testing.assert_close(got.vertices, expected.vertices, rtol=1e-3, atol=1e-4)
     with pytest.raises(RuntimeError, match="inference copy"):
         fast.train()
+    assert not fast.training and not fast.encoder.training  # refused before any change
 
 
 def test_for_inference_needs_the_resnet_encoder(images: torch.Tensor) -> None:

@@ -253,6 +253,38 @@ def test_alternate_reproduces_the_paper_loop(tol):
             torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8)
 
 
+def test_alternate_rounds_start_at_the_previous_pose(monkeypatch):
+    """Rounds 2+ of the alternation start from the previous round's pose, not from the
+    closed form: the same solution as the paper's loop, whose every round starts anew, and
+    no more iterations in all. (On a trained model's regressed points, 200 test images of the
+    quick reproduction, it halved them: 2459 against 4685.)"""
+    import ttp.solvers.pose_deform as pose_deform
+
+    starts, outputs = [], []
+
+    def spy(data, options, initial=None):
+        starts.append(initial)
+        outputs.append(solve(data, options, initial))
+        return outputs[-1]
+
+    solve = pose_deform.solve
+    monkeypatch.setattr(pose_deform, "solve", spy)
+    p = small(batch=3, noise=0.05)
+    u, T, basis, v = p.inputs()
+    out = PoseDeformSolver(n_iters=4, gamma=0.05, method="alternate")(u, T, basis, v)
+    assert starts[0] is None and len(starts) == 4
+    for previous, start in zip(outputs[:-1], starts[1:], strict=True):
+        torch.testing.assert_close(start.rotation, previous.rotation.detach())
+        torch.testing.assert_close(start.log_scale, previous.scale.detach().log())
+    c, cold = u.new_zeros(u.shape[0], basis.shape[-3]), 0
+    for _ in range(4):
+        pose = PoseSolver()(u, T + torch.einsum("knd,bk->bnd", basis, c), v)
+        c = RidgeDeformSolver(gamma=0.05)(u, T, basis, pose.camera, v).coefficients
+        cold = cold + pose.iterations
+    torch.testing.assert_close(out.coefficients, c, atol=1e-8, rtol=1e-6)
+    assert out.iterations.sum() <= cold.sum(), (out.iterations, cold)
+
+
 def test_alternate_std_reproduces_the_paper_loop(tol):
     p = small(batch=3, noise=0.05)
     out = PoseDeformSolver(n_iters=3, gamma=0.05, method="alternate", scale="std")(*p.inputs())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 
@@ -34,6 +35,12 @@ class _BasicBlock(nn.Module):
         identity = x if self.downsample is None else self.downsample(x)
         out = self.relu(self.bn1(self.conv1(x)))
         return self.relu(self.bn2(self.conv2(out)) + identity)
+
+
+INFERENCE_COPY_TRAIN = (
+    "train: this is an inference copy (for_inference folded its encoder's batch norms); train "
+    "the original and copy it again"
+)
 
 
 def _fold_batch_norms(trunk: nn.ModuleDict) -> None:
@@ -163,10 +170,19 @@ class ResNet18Encoder(nn.Module):
                 oneDNN's CPU convolutions are fastest in.
             bfloat16: run the convolutions in bfloat16 (``torch.autocast``) and return the
                 maps in the input's dtype: about 0.5 % relative error in the output map, and
-                faster only on CPUs with bfloat16 instructions (AVX512-BF16, AMX).
+                faster only on CPUs with bfloat16 instructions (AVX512-BF16, AMX). Needs a
+                float32 encoder.
 
         Returns:
-            The new encoder (this one is unchanged).
+            The new encoder (this one is unchanged). It computes no gradients (an image
+            that requires one is a RuntimeError), and its state dict is not the original's
+            (the norms are gone, the convolutions have biases): save the original, load it,
+            then copy.
+
+        Raises:
+            TypeError: a flag that is not a bool.
+            ValueError: ``bfloat16`` for an encoder that is not float32, or an encoder that is
+                already a copy.
 
         Example:
             >>> encoder = ResNet18Encoder(width=8).eval()
@@ -181,6 +197,9 @@ class ResNet18Encoder(nn.Module):
                 raise TypeError(f"{name}: expected a bool, got {type(value).__name__}")
         if self.inference_only:
             raise ValueError("for_inference: this encoder is already an inference copy")
+        dtype = self.trunk["conv1"].weight.dtype
+        if bfloat16 and dtype != torch.float32:
+            raise ValueError(f"bfloat16: needs a float32 encoder (autocast), got {dtype}")
         encoder = copy.deepcopy(self).eval()
         with torch.no_grad():
             _fold_batch_norms(encoder.trunk)
@@ -189,30 +208,35 @@ class ResNet18Encoder(nn.Module):
         encoder.compute_dtype = torch.bfloat16 if bfloat16 else None
         if channels_last:
             encoder.to(memory_format=torch.channels_last)
-        for parameter in encoder.parameters():
-            parameter.requires_grad_(False)
-        return encoder
+        return encoder.requires_grad_(False)
 
     def train(self, mode: bool = True) -> ResNet18Encoder:
         if mode and self.inference_only:
-            raise RuntimeError(
-                "train: this encoder is an inference copy (for_inference folded its batch "
-                "norms); train the original"
-            )
+            raise RuntimeError(INFERENCE_COPY_TRAIN)
         return super().train(mode)
 
-    def _autocast(self, image: torch.Tensor) -> torch.autocast:
-        dtype = self.compute_dtype
-        return torch.autocast(image.device.type, dtype=dtype, enabled=dtype is not None)
+    def _autocast(self, image: torch.Tensor) -> contextlib.AbstractContextManager:
+        """bfloat16 autocast on an inference copy that asks for it; otherwise nothing (a
+        caller's own autocast stays in force)."""
+        if self.compute_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(image.device.type, dtype=self.compute_dtype)
 
     def _trunk(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         check_tensor(image, "image", (None, 3, None, None))
+        if self.inference_only and torch.is_grad_enabled() and image.requires_grad:
+            # its backward would run oneDNN's channels-last convolution backward, which with
+            # few channels corrupted the heap with one thread (torch 2.13)
+            raise RuntimeError(
+                "image: an inference copy (for_inference) computes no gradients; for a "
+                "gradient to the image use the original model"
+            )
         x = (image - self.mean) / self.std
-        # contiguous NCHW wherever a backward may run: oneDNN's CPU convolution backward on
-        # channels-last inputs with few channels corrupted the heap with one thread (torch
-        # 2.13; tests/models/test_encoder.py)
-        last = self.channels_last and not (torch.is_grad_enabled() and image.requires_grad)
-        x = x.contiguous(memory_format=torch.channels_last if last else torch.contiguous_format)
+        # training: contiguous NCHW, since oneDNN's CPU convolution backward on channels-last
+        # inputs with few channels corrupted the heap with one thread (torch 2.13;
+        # tests/models/test_encoder.py)
+        layout = torch.channels_last if self.channels_last else torch.contiguous_format
+        x = x.contiguous(memory_format=layout)
         for name in ("conv1", "bn1", "relu", "maxpool"):
             x = self.trunk[name](x)
         features = {}

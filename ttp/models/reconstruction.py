@@ -28,7 +28,7 @@ from ttp.render import (
     visible_vertices,
 )
 
-from .encoder import ResNet18Encoder
+from .encoder import INFERENCE_COPY_TRAIN, ResNet18Encoder
 
 __all__ = [
     "MeshReconstructor",
@@ -339,11 +339,13 @@ class MeshReconstructor(nn.Module):
             bfloat16: see :meth:`~ttp.models.ResNet18Encoder.for_inference`.
 
         Returns:
-            The new model, of this model's class.
+            The new model, of this model's class; it refuses ``train()`` and gradients to the
+            image, and its state dict is not this model's (save this one, then copy).
 
         Raises:
             TypeError: the model's ``encoder`` is not a ResNet18Encoder, or a flag is not a
                 bool.
+            ValueError: ``bfloat16`` for a model that is not float32.
         """
         encoder = getattr(self, "encoder", None)
         if not isinstance(encoder, ResNet18Encoder):
@@ -353,10 +355,12 @@ class MeshReconstructor(nn.Module):
             )
         fast = encoder.for_inference(channels_last=channels_last, bfloat16=bfloat16)
         model = copy.deepcopy(self, {id(encoder): fast})
-        model.eval()
-        for parameter in model.parameters():
-            parameter.requires_grad_(False)
-        return model
+        return model.eval().requires_grad_(False)
+
+    def train(self, mode: bool = True) -> MeshReconstructor:
+        if mode and getattr(getattr(self, "encoder", None), "inference_only", False):
+            raise RuntimeError(INFERENCE_COPY_TRAIN)  # before any submodule changes mode
+        return super().train(mode)
 
     def _check_image(self, image: object) -> None:
         check_tensor(image, "image", (None, 3, None, None))

@@ -40,8 +40,8 @@ class PoseDeformSolver(nn.Module):
     - ``"alternate"``: the paper's scheme, ``n_iters`` rounds of a pose solve
       (:class:`~ttp.solvers.PoseSolver` on the current shape) then the ridge solve, from
       :math:`c = 0`, each round after the first starting from the previous round's pose
-      (native backend); differentiated through the unrolled rounds (each pose solve implicitly).
-      It need not reach the joint minimum.
+      instead of the ``init`` start (native backend); differentiated through the unrolled
+      rounds (each pose solve implicitly). It need not reach the joint minimum.
 
     Args:
         n_iters: rounds of the ``"alternate"`` method (default 4, the paper's); an error with
@@ -153,11 +153,8 @@ class PoseDeformSolver(nn.Module):
                 out = solve(rigid, self.options, previous)
                 c = ridge_coefficients(data, out.rotation, out.translation, out.scale)
                 if self.options.backend == "native":  # the next round starts at this pose
-                    previous = wp.State(
-                        out.rotation.detach(),
-                        out.translation.detach(),
-                        out.scale.detach().clamp(min=torch.finfo(c.dtype).tiny).log(),
-                        c.new_zeros(c.shape[0], 0),
+                    previous = _detached_state(
+                        out.rotation, out.translation, out.scale, c[:, :0], c
                     )
                 iterations = iterations + out.iterations
             converged = out.converged
@@ -191,15 +188,33 @@ class PoseDeformSolver(nn.Module):
         check_tensor(initial.translation, "initial.translation", ("B", 2), sizes=sizes)
         check_tensor(initial.scale, "initial.scale", ("B",), sizes=sizes)
         check_tensor(initial.coefficients, "initial.coefficients", ("B", "K"), sizes=sizes)
-        like = {"dtype": data.points2d.dtype, "device": data.points2d.device}
-        state = wp.State(
-            initial.rotation.detach().to(**like),
-            initial.translation.detach().to(**like),
-            initial.scale.detach().to(**like).clamp(min=torch.finfo(like["dtype"]).tiny).log(),
-            initial.coefficients.detach().to(**like),
+        state = _detached_state(
+            initial.rotation,
+            initial.translation,
+            initial.scale,
+            initial.coefficients,
+            data.points2d,
         )
         if self.check_values and not bool(  # one host sync, and none with check_values off
             torch.isfinite(torch.cat([x.reshape(-1) for x in state])).all()
         ):
             raise ValueError("initial: expected finite values")
         return state
+
+
+def _detached_state(
+    rotation: torch.Tensor,
+    translation: torch.Tensor,
+    scale: torch.Tensor,
+    coefficients: torch.Tensor,
+    like: torch.Tensor,
+) -> wp.State:
+    """The solver state (log-scale) of a camera and coefficients, detached, in ``like``'s
+    dtype and device: a warm start."""
+    kw = {"dtype": like.dtype, "device": like.device}
+    return wp.State(
+        rotation.detach().to(**kw),
+        translation.detach().to(**kw),
+        scale.detach().to(**kw).clamp(min=torch.finfo(like.dtype).tiny).log(),
+        coefficients.detach().to(**kw),
+    )
