@@ -48,9 +48,7 @@ def _fold_batch_norms(trunk: nn.ModuleDict) -> None:
     in place; the folded norms become identities."""
     trunk["conv1"] = fuse_conv_bn_eval(trunk["conv1"], trunk["bn1"])
     trunk["bn1"] = nn.Identity()
-    for block in trunk.modules():
-        if not isinstance(block, _BasicBlock):
-            continue
+    for block in [m for m in trunk.modules() if isinstance(m, _BasicBlock)]:  # then mutate
         block.conv1, block.bn1 = fuse_conv_bn_eval(block.conv1, block.bn1), nn.Identity()
         block.conv2, block.bn2 = fuse_conv_bn_eval(block.conv2, block.bn2), nn.Identity()
         if block.downsample is not None:

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from ttp.geometry import WeakPerspectiveCamera
-from ttp.geometry.validation import check_choice, check_tensor
+from ttp.geometry.validation import all_finite, check_choice, check_tensor
 
 from . import _weak_perspective as wp
 from ._inputs import Correspondences, prepare
@@ -195,8 +195,8 @@ class PoseDeformSolver(nn.Module):
             initial.coefficients,
             data.points2d,
         )
-        if self.check_values and not bool(  # one host sync, and none with check_values off
-            torch.isfinite(torch.cat([x.reshape(-1) for x in state])).all()
+        if self.check_values and not all_finite(  # one host sync, none with check_values off
+            torch.cat([x.reshape(-1) for x in state])
         ):
             raise ValueError("initial: expected finite values")
         return state
